@@ -24,6 +24,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ..io import write_points
+from ..metrics import _as_poses
 from ._random import TAG, rng
 from .lidar import LidarModel
 from .simulator import Simulator
@@ -60,24 +61,15 @@ KITTI_P: dict[str, np.ndarray] = {
 }
 
 
-def _check_poses(poses) -> np.ndarray:
-    p = np.asarray(poses, dtype=np.float64)
-    if p.ndim == 2:
-        p = p[None]
-    if p.ndim != 3 or p.shape[1:] != (4, 4):
-        raise ValueError(f"poses must have shape (F, 4, 4) or (4, 4), got {np.shape(poses)}")
-    return p
-
-
 def lidar_to_camera_poses(poses, Tr=KITTI_TR) -> np.ndarray:
     """``Tr @ P @ inv(Tr)`` for every (4, 4) lidar pose (KITTI's ground-truth convention)."""
-    p, Tr = _check_poses(poses), np.asarray(Tr, dtype=np.float64)
+    p, Tr = _as_poses("poses", poses), np.asarray(Tr, dtype=np.float64)
     return Tr @ p @ np.linalg.inv(Tr)
 
 
 def camera_to_lidar_poses(poses, Tr=KITTI_TR) -> np.ndarray:
     """``inv(Tr) @ P @ Tr``: the inverse of :func:`lidar_to_camera_poses`."""
-    p, Tr = _check_poses(poses), np.asarray(Tr, dtype=np.float64)
+    p, Tr = _as_poses("poses", poses), np.asarray(Tr, dtype=np.float64)
     return np.linalg.inv(Tr) @ p @ Tr
 
 
@@ -108,7 +100,7 @@ def write_kitti_sequence(out: str | os.PathLike, frames: Iterable[tuple[np.ndarr
     rows = []
     n = 0
     for k, (points, pose) in enumerate(frames):
-        pose = _check_poses(pose)[0]
+        pose = _as_poses("pose", pose)[0]
         if first_inv is None:
             first_inv = np.linalg.inv(pose)
         # frame 0 is exactly the identity, as in KITTI's poses
