@@ -39,7 +39,11 @@ from lidarreg.sim import Simulator  # noqa: E402
 from _common import kitti_scan  # noqa: E402
 
 
-def score(method, pairs) -> dict:
+def score(method, pairs, estimates: list | None = None) -> dict:
+    """RTE / RRE / RR summary and the median ms per pair of ``method`` on ``pairs``.
+
+    ``estimates``: a list that receives the (4, 4) estimates, in pair order.
+    """
     est, gts, times = [], [], []
     method(*pairs[0][:2])  # warm-up
     for src, tgt, T in pairs:
@@ -50,7 +54,26 @@ def score(method, pairs) -> dict:
     rte, rre = registration_errors(np.stack(est), np.stack(gts))
     out = summarize(rte, rre).to_dict()
     out["ms_per_pair"] = 1e3 * float(np.median(times))
+    if estimates is not None:
+        estimates.extend(est)
     return out
+
+
+def translation_diagnostic(estimates, pairs) -> dict:
+    """Has the translation been learned? Compare with the best constant translation.
+
+    ``constant_rte_mean``: mean RTE of predicting the pairs' mean ground-truth translation
+    for every pair (an oracle constant, so a lower bound for any constant predictor);
+    ``corr_xyz``: Pearson correlation of the estimated and true translation per axis
+    (0: the estimate does not follow the motion; 1: it does; None for a constant axis).
+    """
+    t_est = np.stack([np.asarray(T)[:3, 3] for T in estimates])
+    t_gt = np.stack([T[:3, 3] for _, _, T in pairs])
+    const = np.linalg.norm(t_gt - t_gt.mean(0), axis=1).mean()
+    corr = [float(np.corrcoef(t_est[:, i], t_gt[:, i])[0, 1]) if t_est[:, i].std() > 0 and t_gt[:, i].std() > 0
+            else None for i in range(3)]
+    return {"constant_rte_mean": float(const), "corr_xyz": corr,
+            "rte_mean": float(np.linalg.norm(t_est - t_gt, axis=1).mean())}
 
 
 def simulator_pairs(seeds, frames, gap):
@@ -102,8 +125,10 @@ def main() -> int:
     gicp = make_baseline("gicp")
 
     sim = simulator_pairs(args.seeds, args.frames, args.gap)
+    est: list = []
     results = {"simulator": {"seeds": args.seeds, "frames": args.frames, "gap": args.gap, "pairs": len(sim),
-                             "regformer_pp": score(net, sim), "gicp_identity": score(gicp, sim)}}
+                             "regformer_pp": score(net, sim, est), "gicp_identity": score(gicp, sim)}}
+    results["simulator"]["translation_diagnostic"] = translation_diagnostic(est, sim)
     real = kitti_pairs()
     results["kitti_real_1_to_5_frames"] = {"pairs": len(real), "reference": "converged GICP (chained init)",
                                            "regformer_pp": score(net, real)}
