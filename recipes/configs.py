@@ -79,6 +79,11 @@ class RegFormerConfig:
     loss_alpha: tuple[float, ...] = (1.6, 0.8, 0.4, 0.2)
     loss_k_t: float = 0.0
     loss_k_r: float = -2.5
+    loss_sign_invariant: bool = True
+    """``L_rot = min(||q - q_gt||, ||q + q_gt||)`` (``q`` and ``-q`` are one rotation). The
+    paper's Eq. 20 is not sign-invariant; with the refiner's composed quaternions a level
+    whose residual crosses to ``w < 0`` is then stuck at the loss's maximum, where the
+    gradient vanishes (docs/training.md). False gives Eq. 20 as written."""
     # --- misc
     ops_backend: Optional[str] = None
     """Backend of the lidarreg_ops kernels (None: best available)."""

@@ -82,7 +82,8 @@ class RegFormer(nn.Module):
             (ch[0], ch[1], ch[2], me_channels), windows_target=c.refine_windows, k_target=c.refine_k_target,
             head_mlp=c.head_mlp, detach_pose=c.refine_detach_pose, backend=c.ops_backend,
         )
-        self.criterion = RegistrationLoss(alpha=c.loss_alpha, k_t_init=c.loss_k_t, k_r_init=c.loss_k_r)
+        self.criterion = RegistrationLoss(alpha=c.loss_alpha, k_t_init=c.loss_k_t, k_r_init=c.loss_k_r,
+                                          sign_invariant=c.loss_sign_invariant)
 
     # ------------------------------------------------------------------ inputs
     @property

@@ -104,6 +104,29 @@ def test_every_model_forward_backward_on_a_small_sensor(name, record_property):
     print(f"{name}: {count:,} parameters")
 
 
+def test_recipe_loss_is_sign_invariant_so_a_flipped_level_is_not_stuck():
+    """A level whose quaternion crossed to w < 0 (the same rotation) costs nothing extra;
+    with Eq. 20 as written it sits at the loss's maximum (docs/loss.md)."""
+    q_gt = torch.tensor([[0.999, 0.01, -0.02, 0.04]])
+    q_gt = q_gt / q_gt.norm()
+    t_gt = torch.tensor([[-7.0, 0.2, 0.05]])
+    T_gt = se3_from_qt(q_gt, t_gt)
+    for invariant in (True, False):
+        model = small("regformer_pp_kitti", loss_sign_invariant=invariant)
+        assert model.criterion.sign_invariant is invariant
+        near = torch.tensor([[0.998, 0.02, -0.02, 0.05]])
+        good = [(near, t_gt)] * 4
+        flipped = [(near, t_gt), (-near, t_gt), (near, t_gt), (near, t_gt)]
+        out = lambda poses: recipes.RegistrationOutput(  # noqa: E731
+            transform=T_gt, poses=poses, transforms=[se3_from_qt(q, t) for q, t in poses])
+        l_good, l_flip = model.loss(out(good), T_gt), model.loss(out(flipped), T_gt)
+        if invariant:
+            assert torch.allclose(l_flip.total, l_good.total, atol=1e-6)
+        else:  # level 1 pays ~2 alpha_1 exp(-k_r): the trap
+            assert float((l_flip.level[1] - l_good.level[1]).detach()) > 1.9 * math.exp(2.5)
+    assert recipes.get_config("regformer_pp_kitti").loss_sign_invariant is True
+
+
 # ----------------------------------------------------------------- real pair
 @pytest.mark.real_data
 def test_regformer_pp_kitti_on_the_real_pair_gives_a_valid_se3():
