@@ -39,11 +39,9 @@ from lidarreg.sim import Simulator  # noqa: E402
 from _common import kitti_scan  # noqa: E402
 
 
-def score(method, pairs, estimates: list | None = None) -> dict:
-    """RTE / RRE / RR summary and the median ms per pair of ``method`` on ``pairs``.
-
-    ``estimates``: a list that receives the (4, 4) estimates, in pair order.
-    """
+def score(method, pairs) -> tuple[dict, list]:
+    """RTE / RRE / RR summary with the median ms per pair of ``method`` on ``pairs``, and
+    its (4, 4) estimates in pair order."""
     est, gts, times = [], [], []
     method(*pairs[0][:2])  # warm-up
     for src, tgt, T in pairs:
@@ -54,9 +52,7 @@ def score(method, pairs, estimates: list | None = None) -> dict:
     rte, rre = registration_errors(np.stack(est), np.stack(gts))
     out = summarize(rte, rre).to_dict()
     out["ms_per_pair"] = 1e3 * float(np.median(times))
-    if estimates is not None:
-        estimates.extend(est)
-    return out
+    return out, est
 
 
 def translation_diagnostic(estimates, pairs) -> dict:
@@ -72,8 +68,7 @@ def translation_diagnostic(estimates, pairs) -> dict:
     const = np.linalg.norm(t_gt - t_gt.mean(0), axis=1).mean()
     corr = [float(np.corrcoef(t_est[:, i], t_gt[:, i])[0, 1]) if t_est[:, i].std() > 0 and t_gt[:, i].std() > 0
             else None for i in range(3)]
-    return {"constant_rte_mean": float(const), "corr_xyz": corr,
-            "rte_mean": float(np.linalg.norm(t_est - t_gt, axis=1).mean())}
+    return {"constant_rte_mean": float(const), "corr_xyz": corr}
 
 
 def simulator_pairs(seeds, frames, gap):
@@ -125,13 +120,13 @@ def main() -> int:
     gicp = make_baseline("gicp")
 
     sim = simulator_pairs(args.seeds, args.frames, args.gap)
-    est: list = []
+    ours, est = score(net, sim)
     results = {"simulator": {"seeds": args.seeds, "frames": args.frames, "gap": args.gap, "pairs": len(sim),
-                             "regformer_pp": score(net, sim, est), "gicp_identity": score(gicp, sim)}}
-    results["simulator"]["translation_diagnostic"] = translation_diagnostic(est, sim)
+                             "regformer_pp": ours, "gicp_identity": score(gicp, sim)[0],
+                             "translation_diagnostic": translation_diagnostic(est, sim)}}
     real = kitti_pairs()
     results["kitti_real_1_to_5_frames"] = {"pairs": len(real), "reference": "converged GICP (chained init)",
-                                           "regformer_pp": score(net, real)}
+                                           "regformer_pp": score(net, real)[0]}
     r, g = results["simulator"]["regformer_pp"], results["simulator"]["gicp_identity"]
     bars = {
         "rr>=0.95": r["rr"] >= 0.95,

@@ -83,7 +83,7 @@ class RegFormerConfig:
     """``L_rot = min(||q - q_gt||, ||q + q_gt||)`` (``q`` and ``-q`` are one rotation). The
     paper's Eq. 20 is not sign-invariant; with the refiner's composed quaternions a level
     whose residual crosses to ``w < 0`` is then stuck at the loss's maximum, where the
-    gradient vanishes (docs/training.md). False gives Eq. 20 as written."""
+    gradient vanishes (docs/loss.md). False gives Eq. 20 as written."""
     # --- misc
     ops_backend: Optional[str] = None
     """Backend of the lidarreg_ops kernels (None: best available)."""
