@@ -80,9 +80,11 @@ nav:
       - Optimal transport: optimal_transport.md
       - Geometry: geometry.md
       - Pose and refinement: refinement.md
+      - Pose from correspondences: procrustes.md
       - Loss: loss.md
   - API reference:
       - lidarreg: api/lidarreg.md
+      - lidarreg modules: api/lidarreg_modules.md
       - lidarreg.io: api/io.md
       - lidarreg.geometry: api/geometry.md
       - lidarreg.datasets: api/datasets.md
@@ -91,9 +93,12 @@ nav:
       - lidarreg.augment: api/augment.md
       - lidarreg.backbones: api/backbones.md
       - lidarreg.sim: api/sim.md
-      - lidarreg_ops: api/lidarreg_ops.md
-      - recipes: api/recipes.md
+      - lidarreg.train: api/train.md
       - lidarreg.metrics: api/metrics.md
       - lidarreg.odometry: api/odometry.md
       - lidarreg.evaluate: api/evaluate.md
       - lidarreg.baselines: api/baselines.md
+      - lidarreg.plots: api/plots.md
+      - lidarreg.cli: api/cli.md
+      - lidarreg_ops: api/lidarreg_ops.md
+      - recipes: api/recipes.md

@@ -8,10 +8,12 @@ frames of ../shared/data, pairs 1-5 frames apart, against a converged GICP refer
 Usage::
 
     python benchmarks/evaluate_bundled.py CHECKPOINT [--seeds 1000 1001 1002 1003 1004]
-        [--frames 60] [--bundle] [--steps N] [--command "..."] [--budget "..."]
+        [--frames 60] [--bundle | --out-dir DIR] [--steps N] [--hours H] [--machine "..."]
+        [--command "..."] [--budget "..."] [--run RUN_DIR]
 
 ``--bundle`` copies the checkpoint to recipes/weights/regformer_pp_kitti_sim.safetensors and
-writes the card next to it (config, training command, steps, commit, results).
+writes the card next to it (config, training command, steps, hours, machine, commit, results,
+the validation learning curve of ``--run``); ``--out-dir`` writes both to another folder.
 """
 
 from __future__ import annotations
@@ -96,6 +98,14 @@ def kitti_pairs():
     return pairs
 
 
+def _machine() -> str:
+    import os
+    import platform
+
+    dev = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return f"{platform.machine()} {os.cpu_count()} CPU cores, {dev}, torch {torch.__version__}"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkpoint", type=Path)
@@ -103,6 +113,10 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--gap", type=int, default=10)
     ap.add_argument("--bundle", action="store_true")
+    ap.add_argument("--out-dir", type=Path, default=None, help="write weights and card here instead of recipes/weights")
+    ap.add_argument("--hours", type=float, default=None, help="training wall time of the weights (for the card)")
+    ap.add_argument("--machine", default="", help="where the weights were trained (for the card)")
+    ap.add_argument("--run", type=Path, default=None, help="the run folder: its validation records go into the card")
     ap.add_argument("--steps", type=int, default=None, help="training steps of the checkpoint (for the card)")
     ap.add_argument("--command", default="", help="the training command (for the card)")
     ap.add_argument("--budget", default="", help="the training budget used (for the card)")
@@ -135,15 +149,35 @@ def main() -> int:
         "rre_better_than_gicp": (r["rre_mean_all"] or 1e9) < (g["rre_mean_all"] or 1e9),
     }
     results["bars"] = bars
+    from tests.realdata import PROPERTY_PAIRS, trained_properties
+
+    frames = sorted({f for pair in PROPERTY_PAIRS for f in pair})
+    properties = trained_properties(net, {f: kitti_scan(f) for f in frames})
+    results["properties"] = properties
     print(json.dumps(results, indent=2))
-    if args.bundle:
-        dest = ROOT / "recipes" / "weights" / "regformer_pp_kitti_sim.safetensors"
+    if args.bundle or args.out_dir is not None:
+        folder = args.out_dir if args.out_dir is not None else ROOT / "recipes" / "weights"
+        dest = folder / "regformer_pp_kitti_sim.safetensors"
         dest.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(args.checkpoint, dest)
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
-        card = {"model": "regformer_pp_kitti", "config": model.config.to_dict(),
-                "training": {"command": args.command, "steps": args.steps, "budget": args.budget, "commit": commit},
-                "evaluation": results, "size_bytes": dest.stat().st_size}
+        from safetensors import safe_open
+
+        with safe_open(str(args.checkpoint), framework="pt") as f:
+            meta = f.metadata() or {}
+        steps = args.steps if args.steps is not None else int(meta.get("schedule_step", meta.get("train_step", 0)))
+        training = {"command": args.command, "steps": steps, "budget": args.budget, "commit": commit,
+                    "hours": args.hours, "machine": args.machine or _machine()}
+        if args.run is not None:
+            from lidarreg.train.validation import read_validation
+
+            training["learning_curve"] = [
+                {k: r.get(k) for k in ("step", "schedule_step", "rr", "rr_forward", "rr_reverse", "rte_mean_all",
+                                       "rre_mean_all", "inject_rr")} for r in read_validation(args.run)]
+        card = {"model": model.config.description or "regformer_pp_kitti", "config": model.config.to_dict(),
+                "training": training, "evaluation": results, "properties": properties,
+                "properties_note": "tests/realdata.py trained_properties on the real KITTI frames: the worst over its pairs",
+                "size_bytes": dest.stat().st_size}
         dest.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
         print(f"bundled {dest} ({dest.stat().st_size / 2**20:.1f} MiB)")
     return 0

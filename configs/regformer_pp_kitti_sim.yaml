@@ -1,44 +1,46 @@
 # RegFormer++ for KITTI (HDL-64E, 64 x 1792) trained on the simulator: the bundled weights
 # recipes/weights/regformer_pp_kitti_sim.safetensors (recipes.load_pretrained()).
 #
-# Pairs 10 frames apart (0-15 m, the KITTI "10 frames" protocol) from simulated drives through
-# procedural cities, with the reference augmentation (source yaw +-45 deg, roll / pitch +-1 deg,
-# point dropout). Sized for two CPU cores, trained in chunks (docs/training.md):
+# Sized for two CPU cores and trained in chunks (docs/training.md). A run started from the
+# committed weights continues their schedules (schedule.start: null reads the schedule step
+# recorded in model.init):
 #
 #   lidarreg train configs/regformer_pp_kitti_sim.yaml --max-minutes 60            # first chunk
 #   lidarreg train configs/regformer_pp_kitti_sim.yaml --resume --max-minutes 60   # every next one
 #
-# On 2 CPU cores a step of 4 pairs takes ~3.5 s of training, plus ~1.8 s of simulation while the
-# cache fills (the first 500 steps, 2000 pairs, ~7 GB); then ~3.6 s: 10000 steps take ~10-11 hours.
-# The paper's schedule (batch 16, decay every 200000 steps) is scaled down: the same 1e-3 start,
-# the same x0.7 decays, every 2500 steps.
+# Pairs from simulated drives through procedural cities, swapped at random (both directions),
+# with a curriculum on the frame gap and the yaw augmentation (schedule.stages); validation on
+# ten held-out drives (seeds 2000-2009) every 100 steps keeps the best model in
+# <dir>/best.safetensors. The head is the weighted-Procrustes one (docs/procrustes.md: why).
 model:
-  name: regformer_pp_kitti
+  name: regformer_pp_kitti_kabsch
   overrides: {}
-  init: null
+  init: recipes/weights/regformer_pp_kitti_sim.safetensors
+  init_partial: true
 data:
   source: simulator
   simulator:
     sensor: hdl64
     frame_gap: 10
     seed: 0
-    length: 2000
-    pairs_per_world: 8
-    stride: 20
+    length: 4000
+    pairs_per_world: 4
+    stride: 25
     dynamic: true
-    cache_dir: .cache/sim_pairs
+    cache_dir: .cache/sim_scans
   augment:
     enabled: true
-    max_yaw_deg: 45.0
+    max_yaw_deg: 15.0
     max_roll_pitch_deg: 1.0
     max_translation: 0.0
     max_dropout: 0.1
     dropout_target: false
+    swap: 0.5
   batch_size: 4
   shuffle: true
-  num_workers: 1
+  num_workers: 0
 optim:
-  lr: 1.0e-3
+  lr: 5.0e-4
   betas: [0.9, 0.999]
   eps: 1.0e-8
   weight_decay: 0.0
@@ -50,6 +52,12 @@ schedule:
   min_lr: 1.0e-5
   staircase: true
   warmup_steps: 0
+  start: null
+  stages:
+    - {step: 0, frame_gap: [1, 5], max_yaw_deg: 5.0}
+    - {step: 300, frame_gap: [1, 8], max_yaw_deg: 10.0}
+    - {step: 800, frame_gap: [1, 10], max_yaw_deg: 15.0}
+    - {step: 1500, frame_gap: [1, 12], max_yaw_deg: 15.0}
 runtime:
   seed: 0
   deterministic: true
@@ -60,9 +68,16 @@ runtime:
 logging:
   every: 10
   tensorboard: true
-  progress: true
+  progress: false
 checkpoint:
   dir: runs/regformer_pp_kitti_sim
   every: 100
-  keep: 3
+  keep: 2
   export: regformer_pp_kitti_sim.safetensors
+validation:
+  every: 100
+  seeds: [2000, 2001, 2002, 2003, 2004, 2005, 2006, 2007, 2008, 2009]
+  gap: 10
+  pairs_per_seed: 2
+  both_directions: true
+  inject_true_pose: true

@@ -15,11 +15,14 @@ reference shows each parameter with its type and the build stays warning-free:
 * reST's ``Data flow::`` before an indented block becomes ``Data flow:`` (the block is
   rendered as code either way);
 * an attribute without a docstring gets the ``#:`` comment lines right above its
-  assignment (Sphinx's convention, used for the module constants) as its docstring.
+  assignment (Sphinx's convention, used for the module constants) as its docstring;
+* module constants assigned together, ``A, B = 2.0, 5.0``, are attributes of the module
+  (griffe records only single-target assignments), each with the ``#:`` comment above.
 """
 
 from __future__ import annotations
 
+import ast
 import re
 from typing import Any
 
@@ -142,8 +145,36 @@ def comment_docstring(obj: griffe.Object) -> tuple[str, int] | None:
     return ("\n".join(block), i + 2) if block else None
 
 
+def tuple_constants(module: ast.Module) -> list[tuple[str, ast.expr, ast.Assign]]:
+    """``(name, value, statement)`` of each ``A, B = a, b`` at the top level of ``module``."""
+    found = []
+    for stmt in module.body:
+        if not (isinstance(stmt, ast.Assign) and len(stmt.targets) == 1):
+            continue
+        target, value = stmt.targets[0], stmt.value
+        if (
+            isinstance(target, ast.Tuple)
+            and isinstance(value, ast.Tuple)
+            and len(target.elts) == len(value.elts)
+            and all(isinstance(elt, ast.Name) for elt in target.elts)
+        ):
+            found.extend((elt.id, val, stmt) for elt, val in zip(target.elts, value.elts))
+    return found
+
+
 class LidarregDocstrings(griffe.Extension):
     """Applies the rewrites above to every object of the loaded packages."""
+
+    def on_module_members(self, *, node: Any, mod: griffe.Module, **kwargs: Any) -> None:
+        if not isinstance(node, ast.Module):
+            return  # a dynamically inspected module: its attributes are there already
+        for name, value, stmt in tuple_constants(node):
+            if name not in mod.members:
+                mod.set_member(
+                    name,
+                    griffe.Attribute(name, lineno=stmt.lineno, endlineno=stmt.end_lineno, value=ast.unparse(value)),
+                )
+                mod.members[name].labels.add("module-attribute")
 
     def on_object(self, *, obj: griffe.Object, loader: griffe.GriffeLoader | None = None, **kwargs: Any) -> None:
         if obj.is_alias:

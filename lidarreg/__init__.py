@@ -20,6 +20,7 @@ from .loss import RegistrationLoss, RegistrationLossOutput
 from .masks import ProjectionMask, downsample_mask, mask_from_xyz, window_partition, window_reverse
 from .optimal_transport import FeatureOT, log_sinkhorn
 from .pose import PoseHead
+from .procrustes import ProcrustesPoseHead, soft_correspondences, weighted_procrustes
 from .projection import RangeProjection, RingRecoveryError, recover_rings, reproject
 from .range_image import ProjectionStats, RangeImage
 from .refinement import AttentiveCostVolume, PWCPoseRefiner, PyramidLevel, RefinerOutput, SetUpConv
@@ -43,6 +44,7 @@ __all__ = [
     "PointSwinBlock",
     "PointSwinStage",
     "PoseHead",
+    "ProcrustesPoseHead",
     "ProjectionMask",
     "ProjectionStats",
     "PyramidLevel",
@@ -67,6 +69,8 @@ __all__ = [
     "mask_from_xyz",
     "recover_rings",
     "reproject",
+    "soft_correspondences",
+    "weighted_procrustes",
     "window_partition",
     "window_reverse",
 ]

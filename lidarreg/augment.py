@@ -1,6 +1,6 @@
 """Training augmentation of registration pairs, with the ground truth kept consistent.
 
-As in the reference RegFormer training (``../shared/design/NOTES.md`` section 1):
+As in the training of the public RegFormer code (IRMVLab/RegFormer):
 the **source** scan is rotated about its sensor origin by a random rotation
 with yaw uniform in +-45 deg (nuScenes: +-30 deg, :data:`NUSCENES_MAX_YAW_DEG`)
 and roll and pitch uniform in +-1 deg; then a random fraction of the points

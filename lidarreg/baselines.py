@@ -13,12 +13,20 @@ feeds the constant-velocity prediction to those that do).
   Gauss-Newton iterations, convergence at 1e-3 rad / 1e-3 m updates (small_gicp's
   defaults), 1 thread.
 * :class:`SmallGICP` ``("icp")``: point-to-point ICP, same downsampling and limits.
-* :class:`KissICPRegistration`: KISS-ICP's point-to-map registration used pairwise
-  (the target is the map); KISS-ICP is an optional dependency (``pip install kiss-icp``
-  or ``lidarreg[kiss]``), imported only when the method is built.
+* :class:`MultiScaleGICP` ``("gicp-multiscale")``: coarse-to-fine GICP, stages of
+  (voxel, correspondence distance) (3 m, 15 m), (1.5 m, 6 m), (0.5 m, 2 m), (0.25 m, 1 m),
+  each started from the previous stage's result: the coarse stages capture motions of
+  10 m and more that single-scale GICP from the identity cannot.
+* :class:`KissICPRegistration` ``("kiss-icp")``: KISS-ICP's point-to-map registration
+  used pairwise (the target is the map); KISS-ICP is an optional dependency
+  (``pip install kiss-icp`` or ``lidarreg[kiss]``), imported only when the method is built.
 
-All of them start from ``init`` (the identity by default): from the identity, ICP
-methods converge only for small motions (consecutive frames), which is why they trail
+:class:`Refined` polishes any method's estimate with another method started from it;
+:func:`make_refiner` ``("gicp")`` is the GICP polish of ``--refine gicp`` (stages (1 m, 3 m)
+then (0.25 m, 1 m): it pulls in an estimate 1-2 m off).
+
+All of them start from ``init`` (the identity by default): from the identity, single-scale
+ICP methods converge only for small motions (consecutive frames), which is why they trail
 learned methods on the 10-frame and 10 m KITTI protocols.
 """
 
@@ -31,10 +39,17 @@ import numpy as np
 
 __all__ = [
     "BASELINES",
+    "MULTISCALE_STAGES",
+    "REFINERS",
+    "REFINE_STAGES",
     "KissICPRegistration",
+    "MultiScaleGICP",
+    "Refined",
     "RegistrationMethod",
     "SmallGICP",
+    "baseline_name",
     "make_baseline",
+    "make_refiner",
 ]
 
 
@@ -143,6 +158,96 @@ class SmallGICP:
         return np.array(result.T_target_source, dtype=np.float64)
 
 
+#: (voxel m, max correspondence distance m) of :class:`MultiScaleGICP`'s stages, coarse to fine
+MULTISCALE_STAGES: tuple[tuple[float, float], ...] = ((3.0, 15.0), (1.5, 6.0), (0.5, 2.0), (0.25, 1.0))
+#: the stages of the ``--refine gicp`` polish: an estimate 1-2 m off, then standard GICP
+REFINE_STAGES: tuple[tuple[float, float], ...] = ((1.0, 3.0), (0.25, 1.0))
+
+
+@dataclass
+class MultiScaleGICP:
+    """Coarse-to-fine GICP: one :class:`SmallGICP` per stage, each started from the previous result.
+
+    A stage ``(voxel, max_corr)`` downsamples both clouds at ``voxel`` and accepts
+    correspondences up to ``max_corr``: the coarse stages (large voxels, large distances)
+    capture motions far beyond single-scale GICP's 1 m reach, the fine ones restore its
+    accuracy. The first stage starts from ``init`` (the identity by default).
+
+    Args:
+        stages: ``((voxel, max_corr), ...)`` in metres, coarse to fine; default
+            :data:`MULTISCALE_STAGES` ((3, 15), (1.5, 6), (0.5, 2), (0.25, 1)).
+        registration_type: ``"gicp"`` or ``"icp"`` (every stage).
+        max_iterations: per stage, 50.
+        num_neighbors, rotation_epsilon, translation_epsilon, num_threads: as :class:`SmallGICP`.
+        name: label in reports, ``"gicp-multiscale"``.
+    """
+
+    stages: tuple[tuple[float, float], ...] = MULTISCALE_STAGES
+    registration_type: str = "gicp"
+    max_iterations: int = 50
+    num_neighbors: int = 20
+    rotation_epsilon: float = 1e-3
+    translation_epsilon: float = 1e-3
+    num_threads: int = 1
+    name: str = "gicp-multiscale"
+    uses_init: bool = field(default=True, init=False)
+
+    def __post_init__(self) -> None:
+        stages = tuple(tuple(float(x) for x in st) for st in self.stages)
+        if not stages or any(len(st) != 2 for st in stages):
+            raise ValueError(f"stages: expected one or more (voxel, max_corr) pairs, got {self.stages!r}")
+        self.stages = stages
+        self._stages = [
+            SmallGICP(self.registration_type, voxel=v, max_corr=c, max_iterations=self.max_iterations,
+                      num_neighbors=self.num_neighbors, rotation_epsilon=self.rotation_epsilon,
+                      translation_epsilon=self.translation_epsilon, num_threads=self.num_threads)
+            for v, c in stages
+        ]
+
+    def __call__(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None = None) -> np.ndarray:
+        """(N, 3+) source, (M, 3+) target, optional (4, 4) init -> (4, 4) float64 source -> target."""
+        T = check_init(init)
+        for stage in self._stages:
+            T = stage(source, target, T)
+        return T
+
+
+class Refined:
+    """A method's estimate polished by a refiner started from it: ``refiner(s, t, method(s, t, init))``.
+
+    The deployed combination of a learned network and GICP: the network gives a global
+    estimate from the identity, GICP (:func:`make_refiner`) makes it exact when it is
+    within its reach. ``init`` goes to ``method``; ``uses_init`` is ``method``'s.
+
+    Args:
+        method: any harness method (``method(source, target, init=None) -> (4, 4)``).
+        refiner: a method that uses an initial guess (a :class:`SmallGICP`, :class:`MultiScaleGICP`).
+        name: label in reports; default ``"<method> + <refiner>"``.
+    """
+
+    def __init__(self, method: Any, refiner: Any, name: str | None = None) -> None:
+        self.method = method
+        self.refiner = refiner
+        self.uses_init = bool(getattr(method, "uses_init", False))
+        self.name = name or f"{_name(method)} + {_name(refiner)}"
+
+    def refine(self, source: np.ndarray, target: np.ndarray, estimate: np.ndarray) -> np.ndarray:
+        """The refiner from a (4, 4) ``estimate`` of the method -> (4, 4) float64."""
+        T = np.asarray(estimate, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            # nothing to polish: the method's failure stays a failure
+            return T
+        return np.asarray(self.refiner(source, target, T), dtype=np.float64)
+
+    def __call__(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None = None) -> np.ndarray:
+        """(N, 3+) source, (M, 3+) target, optional (4, 4) init -> (4, 4) float64 source -> target."""
+        return self.refine(source, target, self.method(source, target, init))
+
+
+def _name(method: Any) -> str:
+    return str(getattr(method, "name", None) or getattr(method, "__name__", None) or type(method).__name__)
+
+
 def import_kiss_icp() -> Any:
     """``kiss_icp``, or an ImportError that says how to install it."""
     try:
@@ -234,13 +339,41 @@ class KissICPRegistration:
 
 
 #: the classical methods by name
-BASELINES = ("gicp", "icp", "kiss-icp")
+BASELINES = ("gicp", "icp", "gicp-multiscale", "kiss-icp")
+#: other spellings of the names of :data:`BASELINES`
+_ALIASES = {"kiss_icp": "kiss-icp", "kissicp": "kiss-icp", "gicp_multiscale": "gicp-multiscale",
+            "multiscale-gicp": "gicp-multiscale"}
+#: the refiners of :func:`make_refiner` (``--refine``)
+REFINERS = ("gicp",)
+
+
+def baseline_name(name: Any) -> str | None:
+    """The name in :data:`BASELINES` of ``name`` or one of its other spellings; ``None`` if not a baseline."""
+    if not isinstance(name, str):
+        return None
+    name = _ALIASES.get(name, name)
+    return name if name in BASELINES else None
 
 
 def make_baseline(name: str, **kwargs: Any) -> RegistrationMethod:
-    """A classical method by name: ``"gicp"``, ``"icp"`` or ``"kiss-icp"`` (keyword arguments go to its class)."""
-    if name in ("gicp", "icp"):
-        return SmallGICP(name, **kwargs)
-    if name in ("kiss-icp", "kiss_icp", "kissicp"):
+    """A classical method by name: ``"gicp"``, ``"icp"``, ``"gicp-multiscale"`` or ``"kiss-icp"``
+    (keyword arguments go to its class)."""
+    canonical = baseline_name(name)
+    if canonical in ("gicp", "icp"):
+        return SmallGICP(canonical, **kwargs)
+    if canonical == "gicp-multiscale":
+        return MultiScaleGICP(**kwargs)
+    if canonical == "kiss-icp":
         return KissICPRegistration(**kwargs)
     raise ValueError(f"unknown baseline {name!r}; expected one of {', '.join(BASELINES)}")
+
+
+def make_refiner(name: str, **kwargs: Any) -> RegistrationMethod:
+    """The refiner of ``--refine NAME``: ``"gicp"``, GICP in the :data:`REFINE_STAGES` ((1 m voxel,
+    3 m correspondences), then (0.25 m, 1 m)), started from an estimate that may be 1-2 m off.
+
+    Keyword arguments go to :class:`MultiScaleGICP`.
+    """
+    if name == "gicp":
+        return MultiScaleGICP(**{"stages": REFINE_STAGES, "name": "gicp", **kwargs})
+    raise ValueError(f"unknown refiner {name!r}; expected none or one of {', '.join(REFINERS)}")

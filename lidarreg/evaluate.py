@@ -2,9 +2,10 @@
 
 A **method** is any callable ``method(source (N, 3+), target (M, 3+), init=None) -> (4, 4)``
 returning the source -> target transform (:class:`lidarreg.baselines.RegistrationMethod`):
-the classical baselines of :mod:`lidarreg.baselines` (``gicp``, ``icp``, ``kiss-icp``) or a
-learned model wrapped by :class:`LearnedMethod`. :func:`get_method` builds one from a name
-or a checkpoint path.
+the classical baselines of :mod:`lidarreg.baselines` (``gicp``, ``icp``, ``gicp-multiscale``,
+``kiss-icp``) or a learned model wrapped by :class:`LearnedMethod`. :func:`get_method` builds
+one from a name or a checkpoint path, optionally polished by GICP (``refine="gicp"``:
+:class:`lidarreg.baselines.Refined`, the ``--refine gicp`` of the commands).
 
 :func:`evaluate` reads the two scans of every pair, calls the method **from the identity**
 (``init=None``, every method alike), times only that call (``time.perf_counter``; reading
@@ -35,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from .baselines import BASELINES, make_baseline
+from .baselines import BASELINES, REFINERS, Refined, baseline_name, make_baseline, make_refiner
 from .metrics import RegistrationSummary, per_sequence_summaries, registration_errors, summarize
 from .pairs import Consecutive, FrameGap, MinDistance, Pair, PairProtocol, read_geotransformer_pkl, read_hregnet_list
 
@@ -115,14 +116,15 @@ def get_method(
     model: str | None = None,
     checkpoint: str | os.PathLike[str] | None = None,
     sensor: str | None = None,
+    refine: str | None = None,
     **baseline_kwargs: Any,
 ) -> Any:
     """Build a harness method.
 
     At most one of ``spec``, ``model``, ``checkpoint`` may be given:
 
-    * ``spec``: ``"gicp"``, ``"icp"``, ``"kiss-icp"`` (:mod:`lidarreg.baselines`), ``"pretrained"``
-      (the bundled RegFormer++, ``recipes.load_pretrained()``), a bundled checkpoint name
+    * ``spec``: ``"gicp"``, ``"icp"``, ``"gicp-multiscale"``, ``"kiss-icp"`` (:mod:`lidarreg.baselines`),
+      ``"pretrained"`` (the bundled RegFormer++, ``recipes.load_pretrained()``), a bundled checkpoint name
       (``recipes.PRETRAINED``), a ``recipes`` model name, or the path of a checkpoint file;
     * ``model``: a bundled checkpoint name or a ``recipes`` model name (a model name builds a
       **randomly initialised** network, with a warning: for smoke tests);
@@ -132,17 +134,31 @@ def get_method(
     Args:
         sensor: for learned models, a sensor preset to run the network on (the weights are
             the same for every sensor; the projection changes).
+        refine: ``None`` or ``"none"`` (the method alone), or ``"gicp"``: the method's estimate
+            polished by GICP started from it (:func:`lidarreg.baselines.make_refiner`), a
+            :class:`lidarreg.baselines.Refined` named ``"<method> + gicp"``.
         baseline_kwargs: passed to the baseline's class.
 
     Raises:
         FileNotFoundError: a missing checkpoint, or the bundled weights are not shipped.
-        ValueError: an unknown name, or several of ``spec``, ``model``, ``checkpoint``.
+        ValueError: an unknown name or refiner, or several of ``spec``, ``model``, ``checkpoint``.
         ImportError: ``kiss-icp`` without the kiss-icp package.
     """
     given = [x for x in (spec, model, checkpoint) if x is not None]
     if len(given) > 1:
         raise ValueError("give only one of a method, --model and --checkpoint")
-    if spec is not None and spec in BASELINES + ("kiss_icp",):
+    if refine is not None and refine != "none" and refine not in REFINERS:
+        raise ValueError(f"unknown refiner {refine!r}; expected none or one of {', '.join(REFINERS)}")
+    method = _base_method(spec, model, checkpoint, sensor, baseline_kwargs)
+    if refine is None or refine == "none":
+        return method
+    return Refined(method, make_refiner(refine))
+
+
+def _base_method(spec: str | None, model: str | None, checkpoint: Any, sensor: str | None,
+                 baseline_kwargs: dict[str, Any]) -> Any:
+    """:func:`get_method` without the refiner."""
+    if baseline_name(spec) is not None:
         return make_baseline(spec, **baseline_kwargs)
     import recipes
 
@@ -163,7 +179,7 @@ def get_method(
         if model in recipes.PRETRAINED:
             net = recipes.load_pretrained(model)
         elif model in recipes.list_models():
-            warnings.warn(f"{model} is built with random weights (no checkpoint given)", stacklevel=2)
+            warnings.warn(f"{model} is built with random weights (no checkpoint given)", stacklevel=3)
             net = recipes.create_model(model).eval()
         else:
             raise ValueError(

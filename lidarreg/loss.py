@@ -5,11 +5,16 @@ Per level ``l`` (0 = finest, as in the paper):
     L_trans^l = || t^l - t_gt ||_1                                  (Eq. 19)
     L_rot^l   = || q^l / ||q^l|| - q_gt ||_2                         (Eq. 20)
     L^l       = L_trans^l exp(-k_t) + k_t + L_rot^l exp(-k_r) + k_r  (Eq. 18)
-    L         = sum_l alpha^l L^l,   alpha = (1.6, 0.8, 0.4, 0.2)
+    L         = sum_l alpha^l L^l,   alpha = (0.2, 0.4, 0.8, 1.6)  (finest first)
 
 ``k_t`` and ``k_r`` are learnable scalars shared by all levels (initialised at 0.0 and
 -2.5, Sec. 4.1), which balance the units of translation and quaternion. Every level is
 supervised with the same ground-truth pose.
+
+The paper lists the weights "1.6, 0.8, 0.4, and 0.2 for four layers" without their
+order; the authors' reference code (RegFormer's ``get_loss``) gives 1.6 to the coarsest
+level (``1.6 * l3 + 0.8 * l2 + 0.4 * l1 + 0.2 * l0``), so that is the default here: the
+initial pose, which every refinement level starts from, weighs most.
 """
 
 from __future__ import annotations
@@ -22,7 +27,8 @@ from torch import Tensor, nn
 
 __all__ = ["RegistrationLoss", "RegistrationLossOutput"]
 
-PAPER_ALPHA = (1.6, 0.8, 0.4, 0.2)
+#: the reference code's level weights, finest level first (the coarsest weighs 1.6)
+PAPER_ALPHA = (0.2, 0.4, 0.8, 1.6)
 
 
 @dataclass(frozen=True)
@@ -64,9 +70,9 @@ class RegistrationLoss(nn.Module):
 
     Args:
         num_levels: number of supervised levels ``L``. Defaults to ``len(alpha)``, or 4.
-        alpha: per-level weights, finest first. Default: the paper's
-            ``(1.6, 0.8, 0.4, 0.2)`` for 4 levels; for another ``num_levels`` without
-            ``alpha`` the same progression ``1.6 / 2^l``.
+        alpha: per-level weights, finest first. Default: the reference code's
+            ``(0.2, 0.4, 0.8, 1.6)`` for 4 levels (the coarsest weighs 1.6); for another
+            ``num_levels`` without ``alpha`` the same progression, ``1.6 / 2^(L - 1 - l)``.
         k_t_init: initial ``k_t`` (0.0, Sec. 4.1).
         k_r_init: initial ``k_r`` (-2.5, Sec. 4.1).
         sign_invariant: use ``min(||q_gt - q||, ||q_gt + q||)`` for ``L_rot`` (``q`` and
@@ -103,7 +109,7 @@ class RegistrationLoss(nn.Module):
             levels = len(PAPER_ALPHA) if num_levels is None else num_levels
             if isinstance(levels, bool) or not isinstance(levels, int) or levels < 1:
                 raise ValueError(f"num_levels must be a positive int, got {num_levels!r}")
-            alpha = tuple(PAPER_ALPHA[0] / 2**lvl for lvl in range(levels))
+            alpha = tuple(PAPER_ALPHA[-1] / 2 ** (levels - 1 - lvl) for lvl in range(levels))
         alpha = tuple(float(a) for a in alpha)
         if not alpha:
             raise ValueError("alpha must hold one weight per level, got an empty sequence")

@@ -10,7 +10,7 @@ the ground-truth source -> target transform (``docs/conventions.md``):
 A pair is **successful** when ``RRE < rre_threshold`` (5 degrees) **and**
 ``RTE < rte_threshold`` (2 m); both inequalities are strict and both thresholds are
 parameters. The summary (:class:`RegistrationSummary`) fixes the evaluation defects of
-the reference code (``../shared/design/NOTES.md`` section 1):
+the public reference code (IRMVLab/RegFormer):
 
 * the registration recall ``RR`` is ``successes / N`` over **all** N pairs (not N - 1);
 * means and standard deviations of RTE and RRE are given twice, labelled: over the

@@ -2,7 +2,9 @@
 
 * :func:`plot_recall_curves`: registration recall against the RTE and the RRE threshold
   (the paper's Fig. 6), one curve per method;
-* :func:`plot_trajectory`: the top view of a ground-truth and an estimated trajectory.
+* :func:`plot_trajectory`: the top view of a ground-truth and an estimated trajectory;
+* :func:`plot_learning_curves`: held-out validation results against training steps, one
+  line per run (RR in both directions, mean RTE, mean RRE).
 
 Both write a PNG (or any format matplotlib knows from the extension) and return its path.
 """
@@ -16,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["plot_recall_curves", "plot_trajectory", "top_view_axes"]
+__all__ = ["plot_learning_curves", "plot_recall_curves", "plot_trajectory", "top_view_axes"]
 
 
 def _pyplot() -> Any:
@@ -141,4 +143,52 @@ def plot_trajectory(
     ax.legend(loc="best")
     if title:
         ax.set_title(title)
+    return _save(fig, path)
+
+
+def plot_learning_curves(
+    runs: Mapping[str, Sequence[Mapping[str, Any]]],
+    path: str | os.PathLike[str],
+    *,
+    title: str | None = None,
+) -> Path:
+    """Validation results against training steps: RR per direction, mean RTE, mean RRE.
+
+    Args:
+        runs: ``{run label: records}``, each record a mapping with ``step`` and the keys of
+            :class:`lidarreg.train.validation.Validator` (``rr_forward``, ``rr_reverse``,
+            ``rr``, ``rte_mean_all``, ``rre_mean_all``); the ``val`` records of a run's
+            ``metrics.jsonl`` (:func:`lidarreg.train.validation.read_validation`).
+        path: the image file to write.
+        title: figure title.
+
+    Returns:
+        The path written. Raises ``ValueError`` when no run has a record.
+    """
+    if not runs or not any(len(r) for r in runs.values()):
+        raise ValueError("plot_learning_curves needs at least one run with validation records")
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), constrained_layout=True)
+    for k, (label, recs) in enumerate(runs.items()):
+        color = f"C{k}"
+        steps = [r["step"] for r in recs]
+        if any("rr_forward" in r for r in recs):
+            axes[0].plot(steps, [100 * (r.get("rr_forward") or 0) for r in recs], "-", color=color,
+                         label=f"{label}, forward")
+            axes[0].plot(steps, [100 * (r.get("rr_reverse") or 0) for r in recs], "--", color=color,
+                         label=f"{label}, reverse")
+        else:
+            axes[0].plot(steps, [100 * (r.get("rr") or 0) for r in recs], "-", color=color, label=label)
+        axes[1].plot(steps, [r.get("rte_mean_all") for r in recs], "-", color=color, label=label)
+        axes[2].plot(steps, [r.get("rre_mean_all") for r in recs], "-", color=color, label=label)
+    axes[0].set_ylabel("registration recall (%)")
+    axes[0].set_ylim(-2, 102)
+    axes[1].set_ylabel("mean RTE, all pairs (m)")
+    axes[2].set_ylabel("mean RRE, all pairs (deg)")
+    for ax in axes:
+        ax.set_xlabel("training step")
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
     return _save(fig, path)

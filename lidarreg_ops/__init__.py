@@ -1,11 +1,20 @@
 """lidarreg_ops: the custom ops of lidarreg, importable without any build.
 
-Each op is a Python function with a plain-PyTorch reference (the fallback and
-test oracle, in :mod:`lidarreg_ops.reference`), a C++/OpenMP kernel and a CUDA
-kernel (``csrc/<op>/``); the dense kNN uses scipy's cKDTree on the CPU and
-KeOps on the GPU instead. Kernels are compiled on first use and cached (see
-:mod:`lidarreg_ops._build`); if a build fails the op warns once and uses the
-reference. Every op takes ``backend=None | "reference" | "cpu" | "cuda"``.
+Each op is a Python function that checks its inputs and dispatches to one of its
+implementations:
+
+| op | reference | C++ | CUDA | ``backend`` argument |
+|---|---|---|---|---|
+| ``window_select_k`` | ``reference.window_select_k`` | C++/OpenMP kernel | CUDA kernel | ``None``, ``"reference"``, ``"cpu"``, ``"cuda"`` |
+| ``range_scatter`` | ``reference.range_scatter`` | C++/OpenMP kernel | CUDA kernel | ``None``, ``"reference"``, ``"cpu"``, ``"cuda"`` |
+| ``knn_points``, ``radius_search`` | ``reference.knn`` | none (``"cpu"`` runs scipy's cKDTree) | none (``"cuda"`` runs KeOps) | ``None``, ``"reference"``, ``"cpu"``, ``"cuda"``, ``"keops"`` |
+| ``gather_points`` | none (the op is plain PyTorch) | none | none | none |
+
+The references (:mod:`lidarreg_ops.reference`) are plain PyTorch on any device: the
+fallback and the test oracle. The C++ and CUDA kernels (``csrc/<op>/``) are compiled on
+first use and cached (see :mod:`lidarreg_ops._build`); if a build fails the op warns once
+and uses the reference. ``backend=None`` picks the kernel of the inputs' device when it
+can run, else the reference.
 """
 
 from ._backend import BACKENDS, BackendUnavailableError

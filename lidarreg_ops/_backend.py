@@ -1,6 +1,7 @@
 """Backend selection shared by every op.
 
-Every public op takes ``backend=None | "reference" | "cpu" | "cuda"``:
+Every op with compiled kernels takes ``backend=None | "reference" | "cpu" | "cuda"`` (``gather_points``
+is plain PyTorch and takes none; the nearest-neighbour ops also accept ``"keops"``):
 
 * ``"reference"``: plain PyTorch (any device). The fallback and the test oracle.
 * ``"cpu"``: the compiled C++/OpenMP kernel (inputs must be on the CPU).

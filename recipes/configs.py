@@ -69,6 +69,10 @@ class RegFormerConfig:
     ot_eps: float = 0.03
     ot_iters: int = 50
     # --- pose estimation and refinement (Sec. 3.7, Table 2)
+    pose_head: str = "regression"
+    """Initial pose at level 3: ``regression`` (the paper's PoseHead, Eq. 13-15) or ``procrustes``
+    (a weighted Procrustes solve on the soft correspondences of the transport plan,
+    :class:`lidarreg.ProcrustesPoseHead`; not in the paper, docs/procrustes.md)."""
     head_mlp: tuple[int, ...] = (128, 64)
     refine_windows: tuple[tuple[int, int], ...] = ((11, 41), (7, 25), (5, 15))
     refine_k_target: tuple[int, ...] = (10, 6, 6)
@@ -76,7 +80,9 @@ class RegFormerConfig:
     output_level: int = 0
     """Which level's pose is ``output.transform`` (Table 9: 3, 2, 1 or 0)."""
     # --- loss (Sec. 3.8)
-    loss_alpha: tuple[float, ...] = (1.6, 0.8, 0.4, 0.2)
+    loss_alpha: tuple[float, ...] = (0.2, 0.4, 0.8, 1.6)
+    """Level weights, finest level first: the reference code gives 1.6 to the coarsest level
+    (the paper's sentence lists the values without their order; docs/loss.md)."""
     loss_k_t: float = 0.0
     loss_k_r: float = -2.5
     loss_sign_invariant: bool = True
@@ -97,6 +103,8 @@ class RegFormerConfig:
             raise ValueError(f"output_level must be 0, 1, 2 or 3, got {self.output_level}")
         if len(self.loss_alpha) != 4:
             raise ValueError(f"loss_alpha needs one weight per level (4), got {self.loss_alpha}")
+        if self.pose_head not in ("regression", "procrustes"):
+            raise ValueError(f"pose_head must be 'regression' or 'procrustes', got {self.pose_head!r}")
         if self.rows not in (None, "elevation", "ring"):
             raise ValueError(f"rows must be None, 'elevation' or 'ring', got {self.rows!r}")
 

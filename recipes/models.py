@@ -45,6 +45,26 @@ def regformer_pp_argoverse() -> RegFormerConfig:
     return _base("av2", True, "RegFormer++ for Argoverse 2 (two stacked VLP-32C, 64x1792, up_lidar frame)")
 
 
+# ----------------------------------------- the correspondence (Procrustes) pose head
+def _procrustes(name: str, base, description: str) -> None:
+    def make() -> RegFormerConfig:
+        return base().override(pose_head="procrustes", description=description)
+
+    make.__name__ = name
+    register_model(name, "not in the paper: initial pose by weighted Procrustes (docs/procrustes.md)")(make)
+
+
+#: the networks with the Procrustes head instead of the regression head: (name, base, description)
+PROCRUSTES_VARIANTS = [
+    ("regformer_pp_kitti_kabsch", regformer_pp_kitti, "RegFormer++ for KITTI, initial pose by weighted Procrustes"),
+    ("regformer_kitti_kabsch", regformer_kitti, "RegFormer for KITTI, initial pose by weighted Procrustes"),
+    ("regformer_pp_nuscenes_kabsch", regformer_pp_nuscenes,
+     "RegFormer++ for nuScenes, initial pose by weighted Procrustes"),
+]
+for _name, _builder, _desc in PROCRUSTES_VARIANTS:
+    _procrustes(_name, _builder, _desc)
+
+
 # ------------------------------------------------------------------ ablations
 def _ablation(name: str, ref: str, description: str, **changes) -> None:
     def make() -> RegFormerConfig:

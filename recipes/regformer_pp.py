@@ -20,7 +20,8 @@ import torch
 from einops import rearrange
 from torch import Tensor, nn
 
-from lidarreg import FeatureOT, PoseHead, PWCPoseRefiner, PyramidLevel, RangeImage, RangeProjection, RegistrationLoss
+from lidarreg import (FeatureOT, PoseHead, ProcrustesPoseHead, PWCPoseRefiner, PyramidLevel, RangeImage, RangeProjection,
+                      RegistrationLoss, log_sinkhorn, soft_correspondences)
 from lidarreg.geometry import se3_from_qt, se3_to_qt
 
 from .configs import RegFormerConfig
@@ -77,7 +78,11 @@ class RegFormer(nn.Module):
             if c.feature_ot else None
         )
         me_channels = self.feature_ot.out_channels if self.feature_ot is not None else fe_channels
-        self.pose_head = PoseHead(me_channels, ch[3], mlp=tuple(c.head_mlp[:-1]) + (me_channels,))
+        head_mlp = tuple(c.head_mlp[:-1]) + (me_channels,)
+        if c.pose_head == "procrustes":
+            self.pose_head = ProcrustesPoseHead(me_channels, ch[3], mlp=head_mlp)
+        else:
+            self.pose_head = PoseHead(me_channels, ch[3], mlp=head_mlp)
         self.refiner = PWCPoseRefiner(
             (ch[0], ch[1], ch[2], me_channels), windows_target=c.refine_windows, k_target=c.refine_k_target,
             head_mlp=c.head_mlp, detach_pose=c.refine_detach_pose, backend=c.ops_backend,
@@ -102,17 +107,24 @@ class RegFormer(nn.Module):
         return img.to(self.device)
 
     # ----------------------------------------------------------------- network
-    def forward(self, source, target, *, return_attention: bool = False) -> RegistrationOutput:
-        """Register a batch of pairs (see the class docstring)."""
+    def forward(self, source, target, *, return_attention: bool = False,
+                init_pose: tuple[Tensor, Tensor] | None = None) -> RegistrationOutput:
+        """Register a batch of pairs (see the class docstring).
+
+        ``init_pose``: optional ``(q (B, 4), t (B, 3))`` that replaces the initial pose
+        ``(q3, t3)`` of the head (a diagnostic: what the refiner makes of a given start).
+        """
         src_img, tgt_img = self.project(source), self.project(target)
         if src_img.xyz.shape != tgt_img.xyz.shape:
             raise ValueError(f"source and target images differ: {tuple(src_img.xyz.shape)} vs {tuple(tgt_img.xyz.shape)}")
         return self.network(src_img.xyz, src_img.mask, tgt_img.xyz, tgt_img.mask,
-                            src_img.row_elevation, tgt_img.row_elevation, return_attention=return_attention)
+                            src_img.row_elevation, tgt_img.row_elevation, return_attention=return_attention,
+                            init_pose=init_pose)
 
     def network(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
                 src_row_elevation: Tensor | None = None, tgt_row_elevation: Tensor | None = None,
-                *, return_attention: bool = False) -> RegistrationOutput:
+                *, return_attention: bool = False, init_pose: tuple[Tensor, Tensor] | None = None
+                ) -> RegistrationOutput:
         """The network on range images: xyz (B, H, W, 3), masks (B, H, W), row elevations (B, H).
 
         Tensors in, tensors out: this is what ``torch.compile`` and ``torch.export`` see.
@@ -129,13 +141,27 @@ class RegFormer(nn.Module):
         s3, t3 = src[3], tgt[3]
         assoc = self.association(s3.feat, s3.xyz, s3.mask, t3.feat, t3.xyz, t3.mask)
         me = assoc.fe
+        mask3, tmask3 = s3.mask.flatten(1), t3.mask.flatten(1)
+        procrustes = isinstance(self.pose_head, ProcrustesPoseHead)
         # 3. feature-transformed optimal transport (RegFormer++): ME = FE ⊕ FE_trans ⊕ SF
+        plan = None
         if self.feature_ot is not None:
             me = self.feature_ot(_flat(s3.xyz), _flat(assoc.src), _flat(t3.xyz), _flat(assoc.tgt), me,
-                                 s3.mask.flatten(1), t3.mask.flatten(1))
-        # 4. initial pose from ME and the level-3 source features (Eq. 13-15)
-        mask3 = s3.mask.flatten(1)
-        q3, t3_, logits = self.pose_head(me, _flat(s3.feat), mask3, return_logits=True)
+                                 mask3, tmask3, return_transport=procrustes)
+            if procrustes:
+                me, plan = me
+        elif procrustes:  # RegFormer: a transport plan of the associated features themselves
+            plan = _feature_plan(_flat(assoc.src), _flat(assoc.tgt), mask3, tmask3, self.config)
+        # 4. initial pose from ME and the level-3 source features (Eq. 13-15), or from the
+        #    soft correspondences of the plan by a weighted Procrustes solve
+        if procrustes:
+            corr, mass = soft_correspondences(plan, _flat(t3.xyz))
+            q3, t3_, logits = self.pose_head(me, _flat(s3.feat), mask3, _flat(s3.xyz), corr, mass,
+                                             return_logits=True)
+        else:
+            q3, t3_, logits = self.pose_head(me, _flat(s3.feat), mask3, return_logits=True)
+        if init_pose is not None:
+            q3, t3_ = (x.to(q3) for x in init_pose)
         h3, w3 = s3.mask.shape[1:]
         me_img = rearrange(me, "b (h w) c -> b h w c", h=h3, w=w3)
         logits_img = rearrange(logits, "b (h w) c -> b h w c", h=h3, w=w3)
@@ -211,6 +237,18 @@ class _TransformOnly(nn.Module):
 
     def forward(self, src_xyz, src_mask, tgt_xyz, tgt_mask, src_row_elevation, tgt_row_elevation):
         return self.model.network(src_xyz, src_mask, tgt_xyz, tgt_mask, src_row_elevation, tgt_row_elevation).transform
+
+
+def _feature_plan(src_feat: Tensor, tgt_feat: Tensor, src_mask: Tensor, tgt_mask: Tensor,
+                  config: RegFormerConfig) -> Tensor:
+    """(B, n, m) entropic transport plan on the cosine cost of two feature sets (uniform marginals
+    over the valid points), for the Procrustes head of networks without FeatureOT."""
+    f_s = torch.nn.functional.normalize(src_feat.float(), dim=-1, eps=1e-6)
+    f_t = torch.nn.functional.normalize(tgt_feat.float(), dim=-1, eps=1e-6)
+    cost = 1.0 - f_s @ f_t.transpose(1, 2)
+    a = src_mask.float() / src_mask.sum(-1, keepdim=True).clamp_min(1)
+    b = tgt_mask.float() / tgt_mask.sum(-1, keepdim=True).clamp_min(1)
+    return log_sinkhorn(cost, a, b, config.ot_eps, config.ot_iters).exp()
 
 
 def _split(level: PyramidLevel, B: int) -> tuple[PyramidLevel, PyramidLevel]:

@@ -56,3 +56,41 @@ def real_scans() -> list[tuple[str, np.ndarray, str, np.ndarray | None]]:
     for path in sorted((DATA / "fastgicp_pcd").glob("*.pcd")):
         out.append((f"fastgicp/{path.name}", read_points(path), "hdl32", None))
     return out
+
+
+#: the pairs (source frame, target frame) of the KITTI frames that the trained-network properties use
+PROPERTY_PAIRS = ((0, 5), (1, 4), (0, 2))
+#: the yaw (degrees) applied to the target in the yaw-equivariance property
+PROPERTY_YAW_DEG = 10.0
+
+
+def trained_properties(register, scans) -> dict[str, float]:
+    """Properties of a trained registration network on real scans (the worst over PROPERTY_PAIRS).
+
+    Args:
+        register: ``register(source (N, C), target (M, C)) -> (4, 4)`` source->target.
+        scans: ``{frame: (N, 4) points}`` holding the frames of PROPERTY_PAIRS.
+
+    Returns:
+        ``inverse_rte`` / ``inverse_rre``: how far ``register(a, b) @ register(b, a)`` is from
+        the identity (m, degrees); ``yaw_rte`` / ``yaw_rre``: how far the estimate for a target
+        yawed by PROPERTY_YAW_DEG about its origin is from that yaw applied to the estimate
+        for the original target (the true motion changes exactly so).
+    """
+    from lidarreg.metrics import registration_errors
+
+    c, s = np.cos(np.radians(PROPERTY_YAW_DEG)), np.sin(np.radians(PROPERTY_YAW_DEG))
+    Y = np.eye(4)
+    Y[:2, :2] = [[c, -s], [s, c]]
+    out = {"inverse_rte": 0.0, "inverse_rre": 0.0, "yaw_rte": 0.0, "yaw_rre": 0.0}
+    for a, b in PROPERTY_PAIRS:
+        ab = np.asarray(register(scans[a], scans[b]), dtype=np.float64)
+        ba = np.asarray(register(scans[b], scans[a]), dtype=np.float64)
+        rte, rre = registration_errors(ab @ ba, np.eye(4))
+        out["inverse_rte"], out["inverse_rre"] = max(out["inverse_rte"], rte[0]), max(out["inverse_rre"], rre[0])
+        yawed = scans[b].copy()
+        yawed[:, :3] = (yawed[:, :3].astype(np.float64) @ Y[:3, :3].T).astype(np.float32)
+        ay = np.asarray(register(scans[a], yawed), dtype=np.float64)
+        rte, rre = registration_errors(ay, Y @ ab)
+        out["yaw_rte"], out["yaw_rre"] = max(out["yaw_rte"], rte[0]), max(out["yaw_rre"], rre[0])
+    return {k: float(v) for k, v in out.items()}

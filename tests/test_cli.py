@@ -282,6 +282,84 @@ def test_odometry_user_errors(monkeypatch, capsys, sim_seq, tmp_path):
     assert "KITTI root" in err
 
 
+# ---------------------------------------------------------------------------------- refine
+class OffsetNetwork:
+    """Stands in for the bundled weights: every pair's ground truth moved by 1 m along x."""
+
+    def __init__(self, seq: Path) -> None:
+        from lidarreg.datasets import KITTIOdometry
+
+        ds = KITTIOdometry(seq)
+        self.poses = ds.poses
+        self.frame = {self.key(ds[i].points): i for i in range(len(ds))}
+
+    @staticmethod
+    def key(points) -> bytes:
+        return np.ascontiguousarray(np.asarray(points)[:5, :3], dtype=np.float32).tobytes()
+
+    def truth(self, i: int, j: int) -> np.ndarray:
+        from lidarreg.pairs import relative_transform
+
+        return relative_transform(self.poses[i], self.poses[j])
+
+    def register(self, source, target):
+        T = self.truth(self.frame[self.key(source)], self.frame[self.key(target)])
+        T[0, 3] += 1.0
+        return T
+
+
+@pytest.fixture
+def offset_network(monkeypatch, sim_seq) -> OffsetNetwork:
+    """``recipes.load_pretrained()`` returns an :class:`OffsetNetwork` of the simulated drive."""
+    import recipes
+
+    net = OffsetNetwork(sim_seq)
+    monkeypatch.setattr(recipes, "load_pretrained", lambda *args, **kwargs: net)
+    return net
+
+
+def test_register_refine_gicp_polishes_the_networks_estimate(offset_network, sim_seq):
+    v = sim_seq / "velodyne"
+    gt = offset_network.truth(5, 0)
+    alone = invoke_json("register", v / "000005.bin", v / "000000.bin")
+    polished = invoke_json("register", v / "000005.bin", v / "000000.bin", "--refine", "gicp")
+    assert alone["method"] == "pretrained" and polished["method"] == "pretrained + gicp"
+    assert np.linalg.norm(np.array(alone["transform"])[:3, 3] - gt[:3, 3]) == pytest.approx(1.0, abs=1e-5)
+    assert np.linalg.norm(np.array(polished["transform"])[:3, 3] - gt[:3, 3]) < 0.05
+    same = invoke_json("register", v / "000005.bin", v / "000000.bin", "--refine", "none")
+    np.testing.assert_allclose(same["transform"], alone["transform"])
+
+
+def test_eval_refine_gicp_polishes_every_pair(offset_network, sim_seq):
+    base = ["eval", "--data", sim_seq, "--protocol", "frame-gap:10", "--limit", "3", "--no-progress", "--warmup", "0"]
+    alone = invoke_json(*base)
+    polished = invoke_json(*base, "--refine", "gicp")
+    assert alone["method"] == "pretrained" and polished["method"] == "pretrained + gicp"
+    assert alone["pairs"] == polished["pairs"] == 3
+    assert alone["rte_mean_all"] == pytest.approx(1.0, abs=1e-5)
+    assert polished["rr"] == 1.0 and polished["rte_mean_all"] < 0.05 and polished["rre_mean_all"] < 0.3
+
+
+def test_odometry_refine_gicp_polishes_every_step(offset_network, sim_seq, tmp_path):
+    alone = invoke_json("odometry", sim_seq, "--out", tmp_path / "a.txt", "--no-progress")
+    polished = invoke_json("odometry", sim_seq, "--out", tmp_path / "b.txt", "--refine", "gicp", "--no-progress")
+    assert polished["method"] == "pretrained + gicp" and polished["frames"] == 25
+    assert alone["ate"] > 2.0  # 1 m too far per frame, 24 frames
+    assert polished["ate"] < 0.5
+
+
+def test_refine_user_errors(monkeypatch, capsys, sim_seq, tmp_path):
+    v = sim_seq / "velodyne"
+    err = user_error(monkeypatch, capsys, "register", v / "000001.bin", v / "000000.bin", "--method", "gicp",
+                     "--refine", "ndt")
+    assert "--refine" in err and "'ndt'" in err
+    err = user_error(monkeypatch, capsys, "eval", "--data", sim_seq, "--method", "gicp", "--refine", "ndt")
+    assert "--refine" in err
+    err = user_error(monkeypatch, capsys, "odometry", sim_seq, "--out", tmp_path / "o.txt", "--method", "kiss-icp",
+                     "--refine", "gicp")
+    assert "--refine" in err and "KISS-ICP" in err
+
+
 @pytest.mark.real_data
 def test_odometry_eval_real_trajectories(tmp_path):
     root = need(POSES)

@@ -5,13 +5,16 @@
   the names of earlier ones. Blocks that are not meant to run use another fence
   (```text, ```bash, ```console).
 * ``mkdocs build --strict`` (mkdocs.yml: material theme, mkdocstrings API reference) passes.
-* The API reference covers every name in the ``__all__`` of every documented module.
+* Every public module of ``lidarreg``, ``lidarreg_ops`` and ``recipes`` (found by walking the
+  packages) has an API page, and the API reference covers every name in the ``__all__`` of
+  every one of them.
 """
 
 from __future__ import annotations
 
 import importlib
 import os
+import pkgutil
 import re
 import subprocess
 import sys
@@ -121,24 +124,67 @@ def test_block_extraction(tmp_path):
 
 
 # ------------------------------------------------------------------------------- the site
-# the modules of the API reference (docs/api/*.md); every name of their __all__ is documented
-API_MODULES = [
-    "lidarreg",
-    "lidarreg.io",
-    "lidarreg.geometry",
-    "lidarreg.datasets",
-    "lidarreg.pairs",
-    "lidarreg.refine",
-    "lidarreg.augment",
-    "lidarreg.backbones",
-    "lidarreg.sim",
-    "lidarreg_ops",
-    "lidarreg.metrics",
-    "lidarreg.odometry",
-    "lidarreg.evaluate",
-    "lidarreg.baselines",
-    "recipes",
-]
+# the packages whose public modules the API reference must cover
+PACKAGES = ("lidarreg", "lidarreg_ops", "recipes")
+# a `::: dotted.name` mkdocstrings directive on a line of its own
+_DIRECTIVE = re.compile(r"^[ \t]*:::[ \t]+(?P<name>[A-Za-z_][\w.]*)[ \t]*$", flags=re.M)
+
+
+def public_modules(packages: tuple[str, ...] = PACKAGES) -> list[str]:
+    """Every public module of ``packages``: the packages, their subpackages and modules.
+
+    Found with :func:`pkgutil.walk_packages`, so a new module is covered without editing
+    this file. A module is public when no part of its dotted name below the package starts
+    with ``_`` (this excludes ``__main__``, ``_build`` and everything inside a private
+    subpackage).
+    """
+    names = []
+    for package in packages:
+        module = importlib.import_module(package)
+        names.append(package)
+        for info in pkgutil.walk_packages(module.__path__, prefix=package + "."):
+            if not any(part.startswith("_") for part in info.name.split(".")[1:]):
+                names.append(info.name)
+    return sorted(set(names))
+
+
+def documented_modules(docs: Path = DOCS) -> dict[str, list[str]]:
+    """``{dotted name: [pages]}`` of every ``::: name`` directive of the pages under ``docs``."""
+    found: dict[str, list[str]] = {}
+    for page in sorted(docs.rglob("*.md")):
+        for match in _DIRECTIVE.finditer(page.read_text()):
+            found.setdefault(match["name"], []).append(page.relative_to(docs).as_posix())
+    return found
+
+
+def test_public_module_discovery(tmp_path, monkeypatch):
+    """The walk finds modules and subpackages at any depth and skips the private ones."""
+    pkg = tmp_path / "docs_probe_pkg"
+    for rel in ["__init__.py", "__main__.py", "_private.py", "public.py", "sub/__init__.py",
+                "sub/leaf.py", "sub/_hidden.py", "_internal/__init__.py", "_internal/inner.py"]:
+        (pkg / rel).parent.mkdir(parents=True, exist_ok=True)
+        (pkg / rel).write_text("")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert public_modules(("docs_probe_pkg",)) == [
+        "docs_probe_pkg", "docs_probe_pkg.public", "docs_probe_pkg.sub", "docs_probe_pkg.sub.leaf",
+    ]
+    modules = public_modules()
+    for name in ("lidarreg", "lidarreg.train", "lidarreg.plots", "lidarreg_ops.reference.knn", "recipes.registry"):
+        assert name in modules
+    assert not [m for m in modules if "._" in m or m.endswith("__main__")]
+
+
+def test_every_public_module_has_an_api_page(tmp_path):
+    """Each public module of lidarreg, lidarreg_ops and recipes has a `::: module` directive."""
+    documented = documented_modules()
+    missing = [name for name in public_modules() if name not in documented]
+    assert not missing, (
+        "public modules without an API page (add a `::: module.name` directive to a page "
+        "under docs/api/ and the page to the nav of mkdocs.yml): " + ", ".join(missing)
+    )
+    # the check itself: a page-less module is reported
+    (tmp_path / "page.md").write_text("# x\n\n::: lidarreg.io\n    options:\n      members: false\n")
+    assert set(documented_modules(tmp_path)) == {"lidarreg.io"}
 
 
 @pytest.fixture(scope="module")
@@ -168,18 +214,29 @@ def test_mkdocs_build_strict(built_site: Path):
 
 
 def test_api_reference_covers_all_exports(built_site: Path):
+    """Every name of the ``__all__`` of every public module is in the API reference.
+
+    A name counts as documented under its module, under the module that defines it, or under
+    a package above the module that exports the same object (``lidarreg.sim.Simulator`` for
+    ``lidarreg.sim.simulator.Simulator``).
+    """
     anchors: set[str] = set()
     for html in (built_site / "api").rglob("*.html"):
         anchors |= set(re.findall(r'id="([A-Za-z_][\w.]*)"', html.read_text()))
     missing = []
-    for name in API_MODULES:
+    for name in public_modules():
         module = importlib.import_module(name)
-        for export in module.__all__:
+        parents = [name.rsplit(".", depth)[0] for depth in range(1, name.count(".") + 1)]
+        for export in getattr(module, "__all__", ()):
             obj = getattr(module, export)
-            canonical = f"{getattr(obj, '__module__', name)}.{export}"
-            if f"{name}.{export}" not in anchors and canonical not in anchors:
+            candidates = {f"{name}.{export}", f"{getattr(obj, '__module__', name)}.{export}"}
+            candidates |= {
+                f"{parent}.{export}" for parent in parents
+                if getattr(importlib.import_module(parent), export, None) is obj
+            }
+            if not candidates & anchors:
                 missing.append(f"{name}.{export}")
     assert not missing, (
-        "not in the API reference (give it a docstring, or a '#:' comment above a constant): "
-        + ", ".join(missing)
+        "not in the API reference (give it a docstring, or a '#:' comment above a constant, "
+        "and render it on its module's page): " + ", ".join(missing)
     )

@@ -10,7 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lidarreg.baselines import KissICPRegistration, SmallGICP, make_baseline
+from lidarreg.baselines import (
+    KissICPRegistration,
+    MultiScaleGICP,
+    Refined,
+    SmallGICP,
+    make_baseline,
+    make_refiner,
+)
 from lidarreg.datasets import KITTIOdometry
 from lidarreg.evaluate import (
     DataError,
@@ -280,6 +287,44 @@ def test_learned_checkpoint_in_the_harness(sim_seq, small_checkpoint):
         R = r.transform[:3, :3]
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-4)
     assert get_method(checkpoint=small_checkpoint).name == "small.safetensors"
+
+
+class OffsetOracle(Oracle):
+    """The ground truth moved by 1 m along x: a network whose estimate is 1 m off."""
+
+    name = "offset"
+
+    def __call__(self, source, target, init=None):
+        T = super().__call__(source, target, init)
+        T[0, 3] += 1.0
+        return T
+
+
+def test_refine_gicp_pulls_a_1m_off_method_onto_the_truth(sim_seq):
+    """From 1 m off, the GICP polish lands where GICP started from the ground truth lands
+    (GICP's own accuracy on sparse VLP-16 scans, 0.01-0.1 m); GICP from the identity fails."""
+    ds = KITTIOdometry(sim_seq)
+    base = OffsetOracle(ds)
+    methods = [base, Refined(base, make_refiner("gicp")), Refined(Oracle(ds), make_baseline("gicp")), "gicp"]
+    alone, polished, floor, gicp = evaluate_methods(ds, "frame-gap:5", methods, limit=4, warmup=0)
+    np.testing.assert_allclose(alone.rte, 1.0, atol=1e-6)
+    assert polished.method == "offset + gicp" and polished.summary.rr == 1.0
+    np.testing.assert_allclose(polished.rte, floor.rte, atol=0.01)
+    np.testing.assert_allclose(polished.rre, floor.rre, atol=0.05)
+    assert polished.rte.max() < 0.1 and polished.rre.max() < 1.0
+    assert gicp.summary.rr == 0.0 and gicp.rte.min() > 4.0  # 7 m apart: out of GICP's reach from the identity
+    assert [(r.source_index, r.target_index) for r in polished.records] == [(0, 5), (1, 6), (2, 7), (3, 8)]
+
+
+def test_get_method_refine():
+    m = get_method("gicp", refine="gicp")
+    assert isinstance(m, Refined) and isinstance(m.method, SmallGICP) and isinstance(m.refiner, MultiScaleGICP)
+    assert m.name == "gicp + gicp" and m.uses_init
+    assert m.refiner.stages == ((1.0, 3.0), (0.25, 1.0))
+    assert isinstance(get_method("gicp", refine="none"), SmallGICP)
+    assert isinstance(get_method("gicp_multiscale"), MultiScaleGICP)
+    with pytest.raises(ValueError, match="unknown refiner 'ndt'"):
+        get_method("gicp", refine="ndt")
 
 
 def test_get_method_errors(tmp_path):

@@ -84,9 +84,10 @@ def test_learnable_weights_init_and_gradients():
 
 
 def test_alpha_weighting_and_defaults():
-    assert RegistrationLoss().alpha == (1.6, 0.8, 0.4, 0.2)
-    assert RegistrationLoss(num_levels=4).alpha == (1.6, 0.8, 0.4, 0.2)
-    assert RegistrationLoss(num_levels=3).alpha == (1.6, 0.8, 0.4)
+    # the reference code's order: the coarsest level (last) weighs 1.6, the finest 0.2
+    assert RegistrationLoss().alpha == (0.2, 0.4, 0.8, 1.6)
+    assert RegistrationLoss(num_levels=4).alpha == (0.2, 0.4, 0.8, 1.6)
+    assert RegistrationLoss(num_levels=3).alpha == (0.4, 0.8, 1.6)
     assert RegistrationLoss(alpha=[2.0, 1.0]).num_levels == 2
     g = torch.Generator().manual_seed(0)
     q_gt = torch.nn.functional.normalize(torch.randn(5, 4, generator=g), dim=-1)

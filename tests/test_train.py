@@ -19,7 +19,6 @@ import yaml
 import recipes
 from lidarreg.train import (
     ConfigError,
-    PairCache,
     StepSampler,
     TrainConfig,
     Trainer,
@@ -153,9 +152,15 @@ def test_example_configs_load():
         cfg = load_config(path)
         assert cfg.model.regformer_config() is not None
     sim = load_config(ROOT / "configs" / "regformer_pp_kitti_sim.yaml")
-    assert (sim.model.name, sim.data.source, sim.data.simulator.sensor, sim.data.simulator.frame_gap) == (
-        "regformer_pp_kitti", "simulator", "hdl64", 10)
-    assert sim.data.augment.enabled and sim.data.augment.max_yaw_deg == 45.0
+    assert (sim.model.name, sim.data.source, sim.data.simulator.sensor) == (
+        "regformer_pp_kitti_kabsch", "simulator", "hdl64")
+    assert sim.data.augment.enabled and sim.data.augment.swap == 0.5  # both directions
+    # the curriculum ends at the 10-frame protocol's range; validation on held-out drives
+    assert sim.schedule.stages[0].frame_gap[1] < 10 <= sim.schedule.stages[-1].frame_gap[1]
+    assert sim.validation.every > 0 and sim.data.simulator.seed not in sim.validation.seeds
+    assert not set(sim.validation.seeds) & {1000, 1001, 1002, 1003, 1004}  # the demo's and the card's drives
+    # the loss weights of the reference code: the coarsest level 1.6, the finest 0.2
+    assert sim.model.regformer_config().loss_alpha == (0.2, 0.4, 0.8, 1.6)
     assert sim.checkpoint.export == "regformer_pp_kitti_sim.safetensors"  # recipes.PRETRAINED's file name
     assert recipes.PRETRAINED["regformer_pp_kitti_sim"] == sim.checkpoint.export
 
@@ -181,7 +186,7 @@ def test_learning_rate_schedule():
 
 def test_step_sampler_splits_and_resumes():
     full = StepSampler(10, 4, seed=3, start=0, stop=6)
-    batches = [[i for i, _ in b] for b in full]
+    batches = [[k.index for k in b] for b in full]
     # an epoch is a permutation (the incomplete last batch dropped); epochs differ
     assert full.steps_per_epoch == 2
     assert len(set(batches[0] + batches[1])) == 8 and set(batches[0] + batches[1]) <= set(range(10))
@@ -190,13 +195,14 @@ def test_step_sampler_splits_and_resumes():
     for step in range(6):
         parts = [StepSampler(10, 4, 3, 0, 6, rank=r, world_size=2).batch_of(step) for r in range(2)]
         glob = full.global_batch(step)
-        assert [i for i, _ in parts[0] + parts[1]] == [i for i, _ in glob]
-        assert [s.entropy for _, s in parts[0] + parts[1]] == [s.entropy for _, s in glob]
-        assert [tuple(s.spawn_key) for _, s in parts[0] + parts[1]] == [tuple(s.spawn_key) for _, s in glob]
+        assert [k.index for k in parts[0] + parts[1]] == [k.index for k in glob]
+        assert [k.seed.entropy for k in parts[0] + parts[1]] == [k.seed.entropy for k in glob]
+        assert [tuple(k.seed.spawn_key) for k in parts[0] + parts[1]] == [tuple(k.seed.spawn_key) for k in glob]
+        assert {k.step for k in parts[0] + parts[1]} == {step}
     # a sampler started at step 3 yields what the uninterrupted one does from there
-    later = [[i for i, _ in b] for b in StepSampler(10, 4, 3, 3, 6)]
+    later = [[k.index for k in b] for b in StepSampler(10, 4, 3, 3, 6)]
     assert later == batches[3:]
-    assert [[i for i, _ in b] for b in StepSampler(10, 4, 3, 0, 2, shuffle=False)] == [[0, 1, 2, 3], [4, 5, 6, 7]]
+    assert [[k.index for k in b] for b in StepSampler(10, 4, 3, 0, 2, shuffle=False)] == [[0, 1, 2, 3], [4, 5, 6, 7]]
     with pytest.raises(ValueError, match="divisible"):
         StepSampler(10, 3, 0, 0, 1, world_size=2)
     with pytest.raises(ValueError, match="fewer than data.batch_size"):
@@ -240,17 +246,21 @@ def test_dataset_source_and_pair_cache(tmp_path):
     with pytest.raises(ConfigError, match="no velodyne folder"):
         Trainer(cfg.override(data={"dataset": {"root": str(tmp_path / "nothing")}}), progress=False)
 
+    # the scan cache: a scan simulated once serves every gap and every later dataset
     calls = []
 
     class Counting(SimulatedPairs):
-        def __getitem__(self, i):
-            calls.append(i)
-            return super().__getitem__(i)
+        def _simulator(self, w):
+            calls.append(w)
+            return super()._simulator(w)
 
-    cache = PairCache(Counting(sensor, 10, seed=1, length=4), tmp_path / "cache", {"seed": 1})
-    first = cache[2]
-    again = PairCache(Counting(sensor, 10, seed=1, length=4), tmp_path / "cache", {"seed": 1})[2]
-    assert calls == [2] and all(torch.equal(a, b) for a, b in zip(first, again))
+    first = Counting(sensor, 10, seed=1, length=4, cache_dir=tmp_path / "cache").pair(2)
+    n = len(calls)
+    assert n >= 1
+    again = Counting(sensor, 10, seed=1, length=4, cache_dir=tmp_path / "cache").pair(2)
+    assert len(calls) == n and all(torch.equal(a, b) for a, b in zip(first, again))
+    plain = SimulatedPairs(sensor, 10, seed=1, length=4).pair(2)
+    assert all(torch.equal(a, b) for a, b in zip(first, plain))
     assert not list((tmp_path / "cache").rglob("*.tmp*"))
 
 
@@ -571,3 +581,171 @@ def test_cli_errors_for_missing_files_and_resume(tmp_path):
     assert isinstance(res.exception, UserError) and "nothing to resume" in str(res.exception)
     res = runner.invoke(app, ["train", str(tmp_path / "c.yaml"), "--set", "data.batch_size=32"])
     assert isinstance(res.exception, UserError) and "16 pairs, fewer than data.batch_size (32)" in str(res.exception)
+
+
+# ------------------------------------------------------------- curriculum, swap, validation
+class _FakePairs(torch.utils.data.Dataset):
+    """Pairs whose content tells what was asked: T's translation is (index, gap, +-1)."""
+
+    def __init__(self) -> None:
+        self.calls = []
+
+    def __len__(self) -> int:
+        return 8
+
+    def pair(self, i, gap=None, *, reverse=False):
+        self.calls.append((i, gap, reverse))
+        T = torch.eye(4)
+        T[:3, 3] = torch.tensor([float(i), float(gap or 0), 1.0])
+        src, tgt = torch.full((5, 4), float(i)), torch.full((7, 4), -1.0)
+        if reverse:
+            return tgt, src, torch.linalg.inv(T)
+        return src, tgt, T
+
+
+def test_stages_and_swap_follow_the_step():
+    from lidarreg.train import AugmentConfig, AugmentedPairs, PairKey, StageConfig, stage_at
+
+    stages = (StageConfig(step=0, frame_gap=(1, 3), max_yaw_deg=5.0), StageConfig(step=10, frame_gap=7),
+              StageConfig(step=20, max_yaw_deg=30.0))
+    assert stage_at(stages, 5) == {"frame_gap": (1, 3), "max_yaw_deg": 5.0}
+    assert stage_at(stages, 25) == {"frame_gap": 7, "max_yaw_deg": 30.0}
+    assert stage_at((StageConfig(step=3, frame_gap=2),), 1) == {}
+    pairs = _FakePairs()
+    aug = AugmentedPairs(pairs, AugmentConfig(enabled=False, swap=0.5), stages, start=5)
+    seeds = [np.random.SeedSequence([1, k]) for k in range(200)]
+    early = [aug[PairKey(k % 8, s, 0)] for k, s in enumerate(seeds)]  # schedule step 5: gaps 1..3
+    gaps = {c[1] for c in pairs.calls}
+    assert gaps == {1, 2, 3}
+    reversed_ = sum(c[2] for c in pairs.calls)
+    assert 70 < reversed_ < 130  # p = 0.5
+    # a swapped pair is the same motion seen the other way: the source is the old target, T inverted
+    for (src, tgt, T), (i, gap, rev) in zip(early, pairs.calls):
+        fwd = torch.eye(4)
+        fwd[:3, 3] = torch.tensor([float(i), float(gap), 1.0])
+        assert torch.allclose(T, torch.linalg.inv(fwd) if rev else fwd)
+        assert src.shape[0] == (7 if rev else 5)
+    pairs.calls.clear()
+    aug[PairKey(0, seeds[0], 5)]  # schedule step 10: the second stage
+    assert pairs.calls[0][1] == 7
+    # the same key gives the same pair (a pure function of seed and step)
+    a, b = aug[PairKey(3, seeds[7], 2)], aug[PairKey(3, seeds[7], 2)]
+    assert all(torch.equal(x, y) for x, y in zip(a, b))
+    # stage checks
+    with pytest.raises(ConfigError, match=r"schedule.stages\[1\].step: stages must be in increasing step order"):
+        TrainConfig.from_dict({"schedule": {"stages": [{"step": 5}, {"step": 5}]}})
+    with pytest.raises(ConfigError, match=r"data.augment.swap"):
+        TrainConfig.from_dict({"data": {"augment": {"swap": 1.5}}})
+    with pytest.raises(ConfigError, match=r"unknown key schedule.stages\[0\].gap"):
+        TrainConfig.from_dict({"schedule": {"stages": [{"gap": 5}]}})
+
+
+def test_swapped_simulated_pairs_are_the_inverse_motion():
+    from lidarreg.sim import LidarModel, SimulatedPairs
+
+    pairs = SimulatedPairs(LidarModel("tiny", tuple(TINY_ELEVATIONS), 256, 60.0), 4, seed=2, length=4)
+    s, t, T = pairs.pair(1)
+    s2, t2, T2 = pairs.pair(1, reverse=True)
+    assert torch.equal(s, t2) and torch.equal(t, s2)
+    assert torch.allclose(T2.double() @ T.double(), torch.eye(4, dtype=torch.float64), atol=1e-5)
+    s3, t3, T3 = pairs.pair(1, gap=2)
+    assert torch.equal(s3, s) and not torch.equal(t3, t)
+    with pytest.raises(ValueError, match="gap must be an int >= 1"):
+        pairs.pair(1, gap=0)
+
+
+def test_schedule_continues_from_the_init_checkpoint(tmp_path):
+    first = Trainer(tiny(tmp_path / "a", schedule={"steps": 2, "decay_steps": 3}), progress=False)
+    result = first.fit()
+    from safetensors import safe_open
+
+    with safe_open(str(result.export), framework="pt") as f:
+        assert f.metadata()["schedule_step"] == "2"
+    cfg = tiny(tmp_path / "b", model={"init": str(result.export)}, schedule={"steps": 2, "decay_steps": 3})
+    second = Trainer(cfg, progress=False)
+    assert second.schedule_start == 2
+    # lr of the run's step 1 is that of schedule step 3: one decay
+    second.fit(max_steps=2)
+    rec = records(tmp_path / "b")
+    assert rec[0]["lr"] == pytest.approx(learning_rate(2, cfg)) and rec[1]["lr"] == pytest.approx(learning_rate(3, cfg))
+    assert learning_rate(3, cfg) < learning_rate(2, cfg)
+    explicit = Trainer(tiny(tmp_path / "c", model={"init": str(result.export)}, schedule={"start": 0}), progress=False)
+    assert explicit.schedule_start == 0
+
+
+def test_partial_init_loads_what_fits(tmp_path):
+    base = Trainer(tiny(tmp_path / "a", schedule={"steps": 1}), progress=False).fit()
+    kabsch = {"name": "regformer_pp_kitti_kabsch", "overrides": TINY["model"]["overrides"], "init": str(base.export)}
+    with pytest.raises(ConfigError, match="does not fit model regformer_pp_kitti_kabsch"):
+        Trainer(tiny(tmp_path / "b", model=kabsch), progress=False)
+    with pytest.warns(UserWarning, match=r"initialised afresh: pose_head.confidence.bias"):
+        t = Trainer(tiny(tmp_path / "c", model={**kabsch, "init_partial": True}), progress=False)
+    ref = recipes.load_model(base.export).state_dict()
+    own = t.model.state_dict()
+    assert torch.equal(own["refiner.head.0.fc_t.weight"], ref["refiner.head.0.fc_t.weight"])
+
+
+class _Oracle(torch.nn.Module):
+    """Returns the ground truth of each pair (looked up by its point count), or the identity."""
+
+    def __init__(self, truth, identity=False):
+        super().__init__()
+        self.truth, self.identity = truth, identity
+        self.w = torch.nn.Parameter(torch.zeros(()))
+
+    @property
+    def device(self):
+        return torch.device("cpu")
+
+    def forward(self, src, tgt, init_pose=None):
+        T = torch.stack([torch.eye(4) if self.identity else torch.as_tensor(self.truth[(len(s), len(t))]).float()
+                         for s, t in zip(src, tgt)])
+        return type("Out", (), {"transform": T, "transforms": [T, T]})()
+
+
+def test_validation_scores_and_keeps_the_best(tmp_path):
+    from lidarreg.sim import LidarModel
+    from lidarreg.train import ValidationConfig
+    from lidarreg.train.validation import Validator
+
+    sensor = LidarModel("tiny", tuple(TINY_ELEVATIONS), 256, 60.0)
+    v = Validator(ValidationConfig(every=1, seeds=(2000, 2001), pairs_per_seed=2, gap=10), sensor, tmp_path / "cache")
+    pairs = v.pairs()
+    assert len(pairs) == 8 and [p[3] for p in pairs[:2]] == ["forward", "reverse"]
+    assert np.allclose(pairs[0][2] @ pairs[1][2], np.eye(4), atol=1e-9)
+    assert np.linalg.norm(pairs[0][2][:3, 3]) > 2  # the drive moved
+    truth = {(len(s), len(t)): T for s, t, T, _ in pairs}
+    good = v(_Oracle(truth))
+    assert good["rr"] == 1.0 and good["rte_mean_all"] < 1e-5 and good["corr_x"] == pytest.approx(1.0)
+    bad = v(_Oracle(truth, identity=True))
+    t = np.stack([p[2][:3, 3] for p in pairs])
+    assert bad["rte_mean_all"] == pytest.approx(np.linalg.norm(t, axis=1).mean(), rel=1e-5)
+    assert bad["corr_x"] is None and bad["constant_rte"] == pytest.approx(
+        np.linalg.norm(t - t.mean(0), axis=1).mean())
+    # cached: a second validator reads the same scans
+    again = Validator(ValidationConfig(every=1, seeds=(2000, 2001), pairs_per_seed=2, gap=10), sensor,
+                      tmp_path / "cache").pairs()
+    assert all(np.array_equal(a[0], b[0]) for a, b in zip(pairs, again))
+
+    # in a run: records in metrics.jsonl, the best model exported
+    cfg = tiny(tmp_path / "run", schedule={"steps": 2},
+               validation={"every": 1, "seeds": [2000], "pairs_per_seed": 1, "cache_dir": str(tmp_path / "cache")})
+    Trainer(cfg, progress=False).fit()
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    vals = [r for r in lines if "val" in r]
+    assert [r["step"] for r in vals] == [1, 2]
+    for key in ("rr", "rte_l3", "rre_l0", "constant_rte", "inject_rr", "rr_forward", "rr_reverse"):
+        assert key in vals[0]["val"]
+    from lidarreg.plots import plot_learning_curves
+    from lidarreg.train.validation import read_validation
+
+    recs = read_validation(tmp_path / "run")
+    assert [r["step"] for r in recs] == [1, 2] and recs[0]["rr"] == vals[0]["val"]["rr"]
+    png = plot_learning_curves({"tiny": recs}, tmp_path / "curve.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+    with pytest.raises(ValueError, match="at least one run"):
+        plot_learning_curves({"empty": []}, tmp_path / "none.png")
+    best = json.loads((tmp_path / "run" / "best.json").read_text())
+    assert best["step"] in (1, 2) and recipes.load_model(tmp_path / "run" / "best.safetensors") is not None
+    with pytest.raises(ConfigError, match="must not contain the training seed"):
+        TrainConfig.from_dict({"validation": {"every": 5, "seeds": [0, 1]}})

@@ -1,19 +1,171 @@
 """``lidarreg demo``: the main job on the embedded defaults.
 
-Simulates a short seeded drive, registers its 10-frame-apart pairs with the bundled
-RegFormer++ and with GICP, prints a side-by-side table, and writes the recall curves
-and an attention-weight image (the paper's Fig. 10) as PNG.
+Simulates a short seeded drive and registers its 10-frame-apart pairs with the bundled
+RegFormer++ alone, with RegFormer++ polished by GICP (what ``--refine gicp`` does), and with
+the classical pipelines: coarse-to-fine GICP, KISS-ICP (pairwise) and GICP from the
+identity. Prints a side-by-side table, says so when the network alone loses to a classical
+pipeline, and writes the recall curves and an attention-weight image (the paper's Fig. 10)
+as PNG.
 """
 
 from __future__ import annotations
 
+import os
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any, Optional
 
 import numpy as np
 import typer
 
-from ._app import app, echo_json, user_errors
+from ._app import UserError, app, echo_json, user_errors
+
+#: the row of the network alone, and of its estimate polished by GICP
+NETWORK = "RegFormer++ (bundled)"
+POLISHED = f"{NETWORK} + GICP"
+#: the classical rows: (label, name of :func:`lidarreg.baselines.make_baseline`), strongest first
+CLASSICAL = (
+    ("GICP multi-scale (small_gicp)", "gicp-multiscale"),
+    ("KISS-ICP (pairwise)", "kiss-icp"),
+    ("GICP (small_gicp)", "gicp"),
+)
+
+
+def free_cores() -> int:
+    """The CPU cores the 1-minute load average leaves free, at least 1.
+
+    Torch threads that wait on cores busy with other work run many times slower than one
+    thread alone (their barriers spin), so the network gets only the idle cores."""
+    cores = os.cpu_count() or 1
+    try:
+        busy = os.getloadavg()[0]
+    except OSError:  # no load average on this platform
+        return cores
+    return max(1, min(cores, int(round(cores - busy))))
+
+
+def classical_methods() -> tuple[dict[str, Any], dict[str, str]]:
+    """``({label: method}, {label: reason})``: the classical rows that run here, and those that
+    cannot (KISS-ICP without the optional kiss-icp package) with the reason."""
+    from ..baselines import make_baseline
+
+    methods, skipped = {}, {}
+    for label, name in CLASSICAL:
+        try:
+            methods[label] = make_baseline(name)
+        except ImportError as exc:
+            skipped[label] = str(exc)
+    return methods, skipped
+
+
+def _score(estimates: Sequence[np.ndarray], gts: np.ndarray, seconds: Sequence[float],
+           kind: str) -> tuple[dict[str, Any], tuple[np.ndarray, np.ndarray]]:
+    """``(row, (rte (P,), rre (P,)))`` of P (4, 4) estimates against ``gts`` (P, 4, 4)."""
+    from ..metrics import registration_errors, summarize
+
+    rte, rre = registration_errors(np.stack(estimates), gts)
+    row = {**summarize(rte, rre).to_dict(), "ms_per_pair": 1e3 * float(np.median(seconds)), "kind": kind}
+    return row, (rte, rre)
+
+
+def compare(scans: Sequence[Any], pairs: Sequence[tuple[int, int]], network: Any, classical: Mapping[str, Any],
+            *, progress: bool = False) -> tuple[dict[str, dict], dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """Register every pair ``(i, j)`` (source ``scans[i]``, target ``scans[j]``) with every method.
+
+    Rows: :data:`NETWORK` (``network`` from the identity), :data:`POLISHED` (its estimate
+    polished by :func:`lidarreg.baselines.make_refiner` ``("gicp")``, timed as network plus
+    polish), then ``classical`` in order (each from the identity). Each method is called once
+    untimed on the first two scans first (kernels, caches).
+
+    Args:
+        scans: simulated scans with ``points`` (N, 4) and world ``pose`` (4, 4).
+        pairs: P (source, target) indices.
+        network: a harness method (:class:`lidarreg.evaluate.LearnedMethod`).
+        classical: ``{label: method}``.
+
+    Returns:
+        ``({label: row}, {label: (rte (P,) m, rre (P,) degrees)})``; a row is the summary's
+        fields (``rr``, ``rte_mean_success``, ...), ``ms_per_pair`` (median) and ``kind``
+        (``"learned"`` or ``"classical"``).
+    """
+    from tqdm import tqdm
+
+    from ..baselines import Refined, make_refiner
+
+    gts = np.stack([np.linalg.inv(scans[j].pose) @ scans[i].pose for i, j in pairs])
+    polished = Refined(network, make_refiner("gicp"), name=POLISHED)
+    rows, errors = {}, {}
+    first = (scans[0].points, scans[1].points)
+    polished(*first)  # warm-up of both
+    est = {NETWORK: [], POLISHED: []}
+    secs = {NETWORK: [], POLISHED: []}
+    for i, j in tqdm(pairs, unit="pair", desc=POLISHED, disable=not progress):
+        src, tgt = scans[i].points, scans[j].points
+        t0 = time.perf_counter()
+        T = np.asarray(polished.method(src, tgt), dtype=np.float64)  # the network
+        t1 = time.perf_counter()
+        T_polished = polished.refine(src, tgt, T)  # the same code as Refined.__call__, timed apart
+        t2 = time.perf_counter()
+        est[NETWORK].append(T)
+        est[POLISHED].append(T_polished)
+        secs[NETWORK].append(t1 - t0)
+        secs[POLISHED].append(t2 - t0)
+    for label in (NETWORK, POLISHED):
+        rows[label], errors[label] = _score(est[label], gts, secs[label], "learned")
+    for label, method in classical.items():
+        method(*first)
+        estimates, times = [], []
+        for i, j in tqdm(pairs, unit="pair", desc=label, disable=not progress):
+            t0 = time.perf_counter()
+            estimates.append(np.asarray(method(scans[i].points, scans[j].points), dtype=np.float64))
+            times.append(time.perf_counter() - t0)
+        rows[label], errors[label] = _score(estimates, gts, times, "classical")
+    return rows, errors
+
+
+def losses(rows: Mapping[str, Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """For each learned row that a classical row beats on RR (strictly): ``{"method", "rr",
+    "loses_to": [{"method", "rr"}, ...]}``, the winners by RR, highest first."""
+    classical = [(k, r["rr"]) for k, r in rows.items() if r.get("kind") == "classical"]
+    out = []
+    for name, r in rows.items():
+        if r.get("kind") != "learned":
+            continue
+        beaten = sorted(((k, rr) for k, rr in classical if rr > r["rr"]), key=lambda x: -x[1])
+        if beaten:
+            out.append({"method": name, "rr": r["rr"], "loses_to": [{"method": k, "rr": rr} for k, rr in beaten]})
+    return out
+
+
+def loss_lines(found: Sequence[Mapping[str, Any]]) -> list[str]:
+    """One line per entry of :func:`losses`, naming the classical method(s) that win."""
+    lines = []
+    for e in found:
+        best, *others = e["loses_to"]
+        line = (f"{e['method']} loses to {best['method']} on RR "
+                f"({100 * e['rr']:.1f} % against {100 * best['rr']:.1f} %)")
+        if others:
+            line += "; also to " + ", ".join(f"{o['method']} ({100 * o['rr']:.1f} %)" for o in others)
+        lines.append(line)
+    return lines
+
+
+def format_table(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The comparison: a header, a rule, one line per row; columns separated by two or more
+    spaces (method, RR %, RTE / RRE over successful pairs, over all pairs, ms per pair)."""
+    w = max([24, *(len(k) + 1 for k in rows)])
+    header = (f"{'method':{w}s} {'RR %':>7s} {'RTE m (succ)':>13s} {'RRE deg (succ)':>15s} {'RTE m (all)':>12s} "
+              f"{'RRE deg (all)':>14s} {'ms/pair':>8s}")
+
+    def f(v, d=3):
+        return "n/a" if v is None else f"{v:.{d}f}"
+
+    lines = [header, "-" * len(header)]
+    for name, r in rows.items():
+        lines.append(f"{name:{w}s} {100 * r['rr']:7.1f} {f(r['rte_mean_success']):>13s} {f(r['rre_mean_success']):>15s} "
+                     f"{f(r['rte_mean_all']):>12s} {f(r['rre_mean_all']):>14s} {r['ms_per_pair']:8.0f}")
+    return lines
 
 
 def _attention_figure(model, source: np.ndarray, target: np.ndarray, path: Path) -> Path:
@@ -50,12 +202,20 @@ def demo(
     gap: int = typer.Option(10, "--gap", min=1, help="frame gap of the pairs"),
     out: Path = typer.Option(Path("lidarreg_demo"), "--out", help="folder for the PNG figures"),
     as_json: bool = typer.Option(False, "--json", help="print machine-readable JSON"),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1,
+                                          help="torch threads of the network (default: the cores the load average "
+                                               "leaves free, at least 1)"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show progress bars"),
 ) -> None:
-    """Simulate a drive, register its pairs with the bundled RegFormer++ and with GICP, compare.
+    """Simulate a drive, register its pairs with the bundled RegFormer++ (alone and polished by
+    GICP) and with classical pipelines (multi-scale GICP, KISS-ICP, GICP), compare.
 
-    Writes OUT/recall.png (recall vs threshold, the paper's Fig. 6) and OUT/attention.png
-    (the pose head's attention per pixel over the range image, Fig. 10).
+    Every method starts from the identity (the polish from the network's estimate). When a
+    learned row (the network alone, or polished) loses to a classical pipeline on RR, a line
+    after the table says so, naming the pipeline. Writes OUT/recall.png (recall vs threshold,
+    the paper's Fig. 6) and OUT/attention.png (the pose head's attention per pixel over the
+    range image, Fig. 10). KISS-ICP's row needs the optional kiss-icp package; without it the
+    row is left out with the reason.
 
     Example: lidarreg demo --frames 40 --seed 1000 --out lidarreg_demo
     """
@@ -64,48 +224,36 @@ def demo(
 
     import recipes
 
-    from ..baselines import make_baseline
-    from ..metrics import registration_errors, summarize
+    from ..evaluate import LearnedMethod
     from ..plots import plot_recall_curves
     from ..sim import Simulator
 
+    if gap >= frames:
+        raise UserError(f"--gap {gap} leaves no pair in a drive of {frames} frames: use a gap below --frames")
+    threads = threads or free_cores()
+    torch.set_num_threads(threads)
     with user_errors("bundled weights"):
         model = recipes.load_pretrained()
     card = recipes.pretrained_card()
     sim = Simulator("hdl64", seed=seed)
     scans = list(tqdm(sim.scans(frames), total=frames, unit="scan", desc="simulate hdl64", disable=not progress))
     pairs = [(i, i + gap) for i in range(frames - gap)]
-    methods = {"RegFormer++ (bundled)": lambda s, t: model.register(s, t), "GICP (small_gicp)": make_baseline("gicp")}
-    rows, errors = {}, {}
-    for name, method in methods.items():
-        method(scans[0].points, scans[1].points)  # warm-up (kernels, caches)
-        estimates, gts, times = [], [], []
-        for i, j in tqdm(pairs, unit="pair", desc=name, disable=not progress):
-            t0 = time.perf_counter()
-            estimates.append(np.asarray(method(scans[i].points, scans[j].points), dtype=np.float64))
-            times.append(time.perf_counter() - t0)
-            gts.append(np.linalg.inv(scans[j].pose) @ scans[i].pose)
-        rte, rre = registration_errors(np.stack(estimates), np.stack(gts))
-        summary = summarize(rte, rre)
-        errors[name] = (rte, rre)
-        rows[name] = {**summary.to_dict(), "ms_per_pair": 1e3 * float(np.median(times))}
+    classical, skipped = classical_methods()
+    rows, errors = compare(scans, pairs, LearnedMethod(model, NETWORK), classical, progress=progress)
+    lost = losses(rows)
     out.mkdir(parents=True, exist_ok=True)
     curve = plot_recall_curves(errors, out / "recall.png", title=f"simulated HDL-64 drive, seed {seed}, {gap}-frame pairs")
     attention = _attention_figure(model, scans[0].points, scans[gap].points, out / "attention.png")
     if as_json:
-        echo_json({"pairs": len(pairs), "methods": rows, "figures": [str(curve), str(attention)],
-                   "weights": card.get("training", {})})
+        echo_json({"pairs": len(pairs), "methods": rows, "losses": lost, "skipped": skipped, "threads": threads,
+                   "figures": [str(curve), str(attention)], "weights": card.get("training", {})})
         return
     typer.echo(f"\n{len(pairs)} pairs {gap} frames apart, simulated HDL-64 drive (seed {seed}), "
                f"success = RTE < 2 m and RRE < 5 deg\n")
-    header = f"{'method':24s} {'RR %':>7s} {'RTE m (succ)':>13s} {'RRE deg (succ)':>15s} {'RTE m (all)':>12s} {'RRE deg (all)':>14s} {'ms/pair':>8s}"
-    typer.echo(header)
-    typer.echo("-" * len(header))
-
-    def f(v, d=3):
-        return "n/a" if v is None else f"{v:.{d}f}"
-
-    for name, r in rows.items():
-        typer.echo(f"{name:24s} {100 * r['rr']:7.1f} {f(r['rte_mean_success']):>13s} {f(r['rre_mean_success']):>15s} "
-                   f"{f(r['rte_mean_all']):>12s} {f(r['rre_mean_all']):>14s} {r['ms_per_pair']:8.0f}")
-    typer.echo(f"\nwrote {curve} and {attention}")
+    for line in format_table(rows):
+        typer.echo(line)
+    notes = loss_lines(lost) + [f"{label}: not run: {reason}" for label, reason in skipped.items()]
+    if notes:
+        typer.echo("\n" + "\n".join(notes))
+    typer.echo(f"\nthe network ran on {threads} torch thread(s), the classical methods on 1")
+    typer.echo(f"wrote {curve} and {attention}")

@@ -7,7 +7,7 @@ from typing import Optional
 import typer
 
 from ._app import UserError, app, echo_json, user_errors
-from .register import METHOD_HELP, resolve_method
+from .register import METHOD_HELP, REFINE_HELP, resolve_method
 
 
 def _sequences(value: Optional[str]) -> Optional[list[str]]:
@@ -28,6 +28,7 @@ def eval_command(
     method: Optional[str] = typer.Option(None, "--method", help=METHOD_HELP + " (default: pretrained)"),
     checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="a checkpoint written by recipes.save_model"),
     sensor: Optional[str] = typer.Option(None, "--sensor", help="run a learned model with this sensor preset"),
+    refine: str = typer.Option("none", "--refine", help=REFINE_HELP),
     sequence: Optional[str] = typer.Option(None, "--sequence",
                                            help="sequence(s) of a KITTI root, comma-separated (08,09,10); with a list, only these"),
     rte: float = typer.Option(2.0, "--rte", help="success needs RTE below this (m)"),
@@ -43,11 +44,14 @@ def eval_command(
 
     RR is the fraction of all pairs with RTE < --rte and RRE < --rre. Means and standard
     deviations are reported over the successful pairs and over all pairs, per sequence too.
-    Every method starts from the identity; the time is that of the method alone (ms per pair).
+    Every method starts from the identity; the time is that of the method alone (ms per pair),
+    with --refine gicp that of the method and its GICP polish together.
 
     Examples:
 
       lidarreg eval --data sim/00 --protocol frame-gap:10 --method gicp
+
+      lidarreg eval --data sim/00 --protocol frame-gap:10 --refine gicp
 
       lidarreg eval --data kitti --sequence 08,09,10 --protocol frame-gap:10 --checkpoint model.safetensors
 
@@ -71,7 +75,7 @@ def eval_command(
             seqs = sorted({sequence_label(p.metadata["sequence"]) for p in pairs if p.metadata.get("sequence") is not None})
     with user_errors("--data"):
         datasets = open_kitti(data, seqs)
-    fn = resolve_method(method, None, checkpoint, sensor)
+    fn = resolve_method(method, None, checkpoint, sensor, refine)
     try:
         result = evaluate(datasets, pairs, fn, rte_threshold=rte, rre_threshold=rre,
                           sequences=seqs if isinstance(pairs, list) else None, limit=limit, progress=progress, warmup=warmup)

@@ -10,7 +10,7 @@ from typing import Optional
 import typer
 
 from ._app import UserError, app, echo_json, user_errors
-from .register import resolve_method
+from .register import REFINE_HELP, check_refine, resolve_method
 
 
 def _open_sequence(path: str, sequence: Optional[str]):
@@ -43,11 +43,12 @@ def odometry_command(
     out: str = typer.Option(..., "--out", help="the KITTI pose file to write (12 numbers per line)"),
     sequence: Optional[str] = typer.Option(None, "--sequence", help="sequence number when SEQUENCE is the KITTI root"),
     method: Optional[str] = typer.Option(None, "--method",
-                                         help="kiss-icp (KISS-ICP's own pipeline), gicp, icp, 'pretrained', a model "
-                                              "name or a checkpoint path (default: pretrained)"),
+                                         help="kiss-icp (KISS-ICP's own pipeline), gicp, icp, gicp-multiscale, "
+                                              "'pretrained', a model name or a checkpoint path (default: pretrained)"),
     model: Optional[str] = typer.Option(None, "--model", help="a bundled or recipes model name"),
     checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="a checkpoint written by recipes.save_model"),
     sensor: Optional[str] = typer.Option(None, "--sensor", help="run a learned model with this sensor preset"),
+    refine: str = typer.Option("none", "--refine", help=REFINE_HELP + "; not with kiss-icp's own pipeline"),
     frame: str = typer.Option("auto", "--frame", help="auto (camera if calib.txt has Tr, as KITTI's ground truth), camera or lidar"),
     limit: Optional[int] = typer.Option(None, "--limit", min=2, help="only the first N scans"),
     plot: Optional[str] = typer.Option(None, "--plot", help="with ground truth: write the trajectory figure to this PNG"),
@@ -60,6 +61,7 @@ def odometry_command(
     calib.txt has Tr (P_cam = Tr P_lidar Tr^-1, like KITTI's ground-truth files, so the output
     can be compared with poses/XX.txt directly), else in the LiDAR frame. With ground truth
     in the sequence, the KITTI metric (t_rel %, r_rel deg/100 m) is printed as well.
+    --refine gicp polishes every pairwise estimate with GICP started from it.
 
     Examples:
 
@@ -67,10 +69,13 @@ def odometry_command(
 
       lidarreg odometry kitti --sequence 09 --checkpoint model.safetensors --out 09.txt
 
+      lidarreg odometry kitti --sequence 09 --refine gicp --out 09.txt
+
       lidarreg odometry sim/00 --method gicp --out est.txt --plot traj.png --json
     """
     import numpy as np
 
+    from ..baselines import baseline_name
     from ..datasets import write_kitti_poses
     from ..odometry import KissICPOdometry, PairwiseOdometry, kitti_odometry_error, lidar_to_camera_poses, run_odometry
 
@@ -84,15 +89,18 @@ def odometry_command(
     if frame == "camera" and Tr is None:
         raise UserError(f"--frame camera needs calib.txt with a Tr line in {sequence_path}")
     to_camera = Tr is not None and frame in ("auto", "camera")
-    if method in ("kiss-icp", "kiss_icp") and model is None and checkpoint is None:
+    if baseline_name(method) == "kiss-icp" and model is None and checkpoint is None:
         if sensor is not None:
             raise UserError("--sensor only applies to learned models")
+        if check_refine(refine) is not None:
+            raise UserError("--refine applies to pairwise methods, not to KISS-ICP's own odometry pipeline "
+                            "(it registers each scan against its map): drop --refine or choose another --method")
         try:
             odo = KissICPOdometry()
         except ImportError as exc:
             raise UserError(str(exc)) from exc
     else:
-        odo = PairwiseOdometry(resolve_method(method, model, checkpoint, sensor))
+        odo = PairwiseOdometry(resolve_method(method, model, checkpoint, sensor, refine))
 
     def scans():
         from ..io import read_points

@@ -122,11 +122,14 @@ class SimulatedPairs(Dataset):
     Item ``i`` is ``(source, target, T)``: two (N, 4) float32 tensors (x, y, z, intensity in
     their own sensor frames) and the (4, 4) float32 ``T_source_to_target`` that maps source
     points into the target frame (``p_t = R p_s + t``, lidarreg's pose convention). The
-    source is frame ``k``, the target frame ``k + gap`` of the same drive.
+    source is frame ``k``, the target frame ``k + gap`` of the same drive
+    (:meth:`pair` gives the pair of item ``i`` at any other gap, or reversed).
 
     Items are deterministic functions of ``(seed, i)``: ``pairs_per_world`` consecutive items
     share a city and a drive (starting ``stride`` frames apart), so workers of a
-    ``DataLoader`` can produce any item independently. Simulating an item takes two scans.
+    ``DataLoader`` can produce any item independently. Simulating an item takes two scans;
+    with ``cache_dir`` every simulated scan is kept on disk (about 1.8 MB for HDL-64), so a
+    scan simulated once serves every gap and every later run with the same simulator settings.
 
     Args:
         sensor: preset name or :class:`~lidarreg.sim.LidarModel`.
@@ -139,11 +142,14 @@ class SimulatedPairs(Dataset):
         world_config: city knobs; ``dynamic``: moving cars and pedestrians.
         with_labels: also return the (N,) uint8 semantic labels of both scans (then items
             are ``(source, target, T, source_labels, target_labels)``).
+        cache_dir: folder of the scan cache (None: no cache); scans live under a
+            sub-folder named by a hash of the settings that define them.
     """
 
     def __init__(self, sensor: str | LidarModel = "hdl64", frame_gap: int | tuple[int, int] = 10, seed: int = 0,
                  length: int = 1000, pairs_per_world: int = 8, stride: int = 20,
-                 world_config: WorldConfig | None = None, dynamic: bool = True, with_labels: bool = False) -> None:
+                 world_config: WorldConfig | None = None, dynamic: bool = True, with_labels: bool = False,
+                 cache_dir: str | os.PathLike | None = None) -> None:
         gaps = (frame_gap, frame_gap) if isinstance(frame_gap, int) else tuple(frame_gap)
         if len(gaps) != 2 or not all(isinstance(g, int) for g in gaps) or not 1 <= gaps[0] <= gaps[1]:
             raise ValueError(f"frame_gap must be an int >= 1 or a (lo, hi) pair of them, got {frame_gap!r}")
@@ -160,6 +166,21 @@ class SimulatedPairs(Dataset):
         self.with_labels = with_labels
         self._sim: Simulator | None = None
         self._sim_index = -1
+        self.cache: Path | None = None
+        if cache_dir is not None:
+            import dataclasses
+            import hashlib
+            import json
+
+            model = sensor if isinstance(sensor, str) else dataclasses.asdict(sensor)
+            key = {"format": "scans-1", "sensor": model, "seed": self.seed, "dynamic": bool(dynamic),
+                   "world_config": None if world_config is None else dataclasses.asdict(world_config)}
+            text = json.dumps(key, sort_keys=True, default=str)
+            self.cache = Path(cache_dir) / hashlib.sha256(text.encode()).hexdigest()[:16]
+            self.cache.mkdir(parents=True, exist_ok=True)
+            card = self.cache / "key.json"
+            if not card.exists():
+                card.write_text(text + "\n")
 
     def __len__(self) -> int:
         return self.length
@@ -181,16 +202,53 @@ class SimulatedPairs(Dataset):
         src = j * self.stride + int(g.integers(0, self.stride))
         return w, src, src + gap
 
-    def __getitem__(self, i: int):
+    def scan(self, w: int, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """``(points (N, 4) float32, world pose (4, 4) float64, labels (N,) uint8 or None)`` of frame
+        ``frame`` of drive ``w`` (from the cache when there; labels only when ``with_labels``)."""
+        path = None if self.cache is None else self.cache / f"w{int(w):07d}_f{int(frame):05d}.npz"
+        if path is not None and path.exists():
+            try:
+                with np.load(path) as f:
+                    if not self.with_labels or "labels" in f:
+                        return f["points"], f["pose"], (f["labels"] if self.with_labels else None)
+            except (OSError, ValueError, KeyError):  # a damaged file: simulate again
+                pass
+        sim = self._simulator(int(w))
+        # one trajectory per drive, long enough for every gap (prefixes of a drive agree)
+        scan = sim.scan(int(frame), sim.trajectory(max(int(frame) + 1, (self.pairs_per_world + 1) * self.stride + 64)))
+        if path is not None:
+            import tempfile
+
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
+            os.close(fd)
+            try:
+                np.savez(tmp, points=scan.points, pose=scan.pose, labels=scan.labels)
+                os.replace(tmp, path)
+            finally:
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
+        return scan.points, scan.pose, (scan.labels if self.with_labels else None)
+
+    def pair(self, i: int, gap: int | None = None, *, reverse: bool = False):
+        """Item ``i`` with another frame gap (None: the item's own) and/or reversed (source and
+        target swapped, ``T`` inverted): ``(source, target, T)`` as the items (plus labels)."""
         w, a, b = self.frames(int(i))
-        sim = self._simulator(w)
-        traj = sim.trajectory(self.pairs_per_world * self.stride + self.gaps[1] + self.stride)
-        s, t = sim.scan(a, traj), sim.scan(b, traj)
-        T = np.linalg.inv(t.pose) @ s.pose
-        out = (torch.from_numpy(s.points), torch.from_numpy(t.points), torch.from_numpy(T.astype(np.float32)))
+        if gap is not None:
+            if isinstance(gap, bool) or not isinstance(gap, (int, np.integer)) or gap < 1:
+                raise ValueError(f"gap must be an int >= 1, got {gap!r}")
+            b = a + int(gap)
+        if reverse:
+            a, b = b, a
+        (ps, Ps, ls), (pt, Pt, lt) = self.scan(w, a), self.scan(w, b)
+        T = np.linalg.inv(Pt) @ Ps
+        out = (torch.from_numpy(np.ascontiguousarray(ps)), torch.from_numpy(np.ascontiguousarray(pt)),
+               torch.from_numpy(T.astype(np.float32)))
         if self.with_labels:
-            out += (torch.from_numpy(s.labels), torch.from_numpy(t.labels))
+            out += (torch.from_numpy(ls), torch.from_numpy(lt))
         return out
+
+    def __getitem__(self, i: int):
+        return self.pair(int(i))
 
 
 def collate_pairs(batch):

@@ -2,8 +2,9 @@
 
 * :mod:`~lidarreg.train.config`: the typed YAML config (:class:`TrainConfig`,
   :func:`load_config`, :func:`dump_config`, :func:`default_config`);
-* :mod:`~lidarreg.train.data`: pair sources (the simulator, datasets + protocols), the
-  on-disk pair cache, the seeded step sampler and augmentation;
+* :mod:`~lidarreg.train.data`: pair sources (the simulator with its scan cache, datasets +
+  protocols), the seeded step sampler, the curriculum stages, swapping and augmentation;
+* :mod:`~lidarreg.train.validation`: validation on held-out simulated drives while training;
 * :mod:`~lidarreg.train.trainer`: :class:`Trainer` (Adam + exponential decay, clipping,
   AMP, DDP, atomic checkpoints, exact resume, TensorBoard / JSON-lines / tqdm logging).
 
@@ -26,13 +27,15 @@ from .config import (
     RuntimeConfig,
     ScheduleConfig,
     SimulatorConfig,
+    StageConfig,
     TrainConfig,
+    ValidationConfig,
     apply_overrides,
     default_config,
     dump_config,
     load_config,
 )
-from .data import AugmentedPairs, DatasetPairs, PairCache, StepSampler, build_pairs, parse_protocol
+from .data import AugmentedPairs, DatasetPairs, PairKey, StepSampler, build_pairs, parse_protocol, stage_at
 from .trainer import CHECKPOINT_FORMAT, TrainResult, Trainer, learning_rate, load_checkpoint, save_checkpoint
 
 __all__ = [
@@ -47,14 +50,16 @@ __all__ = [
     "LoggingConfig",
     "ModelConfig",
     "OptimConfig",
-    "PairCache",
+    "PairKey",
     "RuntimeConfig",
     "ScheduleConfig",
     "SimulatorConfig",
+    "StageConfig",
     "StepSampler",
     "TrainConfig",
     "TrainResult",
     "Trainer",
+    "ValidationConfig",
     "apply_overrides",
     "build_pairs",
     "default_config",
@@ -64,4 +69,5 @@ __all__ = [
     "load_config",
     "parse_protocol",
     "save_checkpoint",
+    "stage_at",
 ]

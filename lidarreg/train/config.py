@@ -48,7 +48,9 @@ __all__ = [
     "RuntimeConfig",
     "ScheduleConfig",
     "SimulatorConfig",
+    "StageConfig",
     "TrainConfig",
+    "ValidationConfig",
     "apply_overrides",
     "default_config",
     "dump_config",
@@ -72,6 +74,10 @@ class ModelConfig:
     may be a preset name or a mapping of ``lidarreg.Sensor`` fields."""
     init: Optional[str] = None
     """Start from the weights of this ``recipes.save_model`` checkpoint (fine-tuning); None: random."""
+    init_partial: bool = False
+    """Load only the tensors of ``init`` whose names and shapes fit the model (for example a
+    network with another pose head); the others keep their initial values and are listed in
+    a warning. False: every tensor must fit."""
 
     def regformer_config(self):
         """The :class:`recipes.RegFormerConfig` this section describes (raises :class:`ConfigError`)."""
@@ -109,9 +115,9 @@ class SimulatorConfig:
     dynamic: bool = True
     """Moving cars and pedestrians."""
     cache_dir: Optional[str] = None
-    """Keep every simulated pair on disk here (keyed by the simulator settings and the index) so that
-    later epochs and resumed runs do not simulate it again; None: no cache. An HDL-64 pair takes
-    about 3.6 MB."""
+    """Keep every simulated scan on disk here (keyed by the simulator settings, the drive and the
+    frame), so that a scan simulated once serves every frame gap, later epochs and resumed runs;
+    None: no cache. An HDL-64 scan takes about 1.8 MB."""
 
 
 @dataclass(frozen=True)
@@ -143,6 +149,9 @@ class AugmentConfig:
     max_dropout: float = 0.1
     """A ratio r ~ U[0, max_dropout) is drawn per cloud, each point dropped with probability r."""
     dropout_target: bool = False
+    swap: float = 0.5
+    """Probability of swapping source and target (``T -> T^-1``), so that training sees both
+    directions of every motion (a user registers scans in either order)."""
 
 
 @dataclass(frozen=True)
@@ -189,6 +198,48 @@ class ScheduleConfig:
     """Decay in steps of ``decay_steps`` (True) or continuously (False)."""
     warmup_steps: int = 0
     """Linear warm-up from 0 over this many steps (0: none, as the paper)."""
+    stages: tuple["StageConfig", ...] = ()
+    """A curriculum: from each stage's ``step`` on, its settings replace the data's (frame gap,
+    augmentation strength). Steps count on the schedule's clock (``start`` + the run's steps)."""
+    start: Optional[int] = None
+    """Schedule step of the run's first step (learning rate and stages). None: the ``schedule_step``
+    recorded in ``model.init``'s checkpoint (a run started from committed weights continues
+    their schedules), or 0."""
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """One stage of ``schedule.stages``: settings that hold from ``step`` on (None: unchanged)."""
+
+    step: int = 0
+    frame_gap: Optional[Union[int, tuple[int, int]]] = None
+    """Frames between source and target, or a (lo, hi) range drawn per pair (simulator data only)."""
+    max_yaw_deg: Optional[float] = None
+    max_translation: Optional[float] = None
+
+
+@dataclass(frozen=True)
+class ValidationConfig:
+    """Validation while training on held-out simulated drives (rank 0; ``every: 0`` turns it off).
+
+    Every ``every`` steps the model registers ``pairs_per_seed`` pairs ``gap`` frames apart of each
+    drive in ``seeds`` (both directions with ``both_directions``); RR, RTE, RRE per level, the
+    translation diagnostic and the true-pose injection test go to ``metrics.jsonl`` and
+    TensorBoard, and the best model (by RR, then mean RTE) to ``<dir>/best.safetensors``.
+    """
+
+    every: int = 0
+    seeds: tuple[int, ...] = (2000, 2001, 2002, 2003, 2004, 2005, 2006, 2007, 2008, 2009)
+    """Drive seeds used for nothing else (training uses data.simulator.seed; the demo 1000)."""
+    gap: int = 10
+    pairs_per_seed: int = 3
+    both_directions: bool = True
+    inject_true_pose: bool = True
+    """Also run the network with the true pose given at level 3 (what the refiner makes of it)."""
+    sensor: Optional[Union[str, dict[str, Any]]] = None
+    """Simulator sensor (None: data.simulator.sensor, else the model's preset)."""
+    cache_dir: Optional[str] = None
+    """Scan cache of the validation drives (None: data.simulator.cache_dir)."""
 
 
 @dataclass(frozen=True)
@@ -247,6 +298,7 @@ class TrainConfig:
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -404,6 +456,24 @@ def _validate(c: TrainConfig) -> None:
     need(0 < s.decay_rate <= 1, "schedule.decay_rate", f"must be in (0, 1], got {s.decay_rate}")
     need(0 <= s.min_lr <= o.lr, "schedule.min_lr", f"must be in [0, optim.lr = {o.lr}], got {s.min_lr}")
     need(s.warmup_steps >= 0, "schedule.warmup_steps", f"must be >= 0, got {s.warmup_steps}")
+    need(s.start is None or s.start >= 0, "schedule.start", f"must be >= 0 or null, got {s.start}")
+    for k, st in enumerate(s.stages):
+        where = f"schedule.stages[{k}]"
+        need(st.step >= 0, f"{where}.step", f"must be >= 0, got {st.step}")
+        need(k == 0 or st.step > s.stages[k - 1].step, f"{where}.step", "stages must be in increasing step order")
+        if st.frame_gap is not None:
+            g = (st.frame_gap, st.frame_gap) if isinstance(st.frame_gap, int) else st.frame_gap
+            need(1 <= g[0] <= g[1], f"{where}.frame_gap", f"must be >= 1 or a (lo, hi) range, got {st.frame_gap}")
+            need(d.source == "simulator", f"{where}.frame_gap", "a frame-gap stage needs data.source: simulator")
+        need(st.max_yaw_deg is None or st.max_yaw_deg >= 0, f"{where}.max_yaw_deg", "must be >= 0")
+        need(st.max_translation is None or st.max_translation >= 0, f"{where}.max_translation", "must be >= 0")
+    need(0 <= a.swap <= 1, "data.augment.swap", f"must be a probability in [0, 1], got {a.swap}")
+    v = c.validation
+    need(v.every >= 0, "validation.every", f"must be >= 0, got {v.every}")
+    need(v.gap >= 1 and v.pairs_per_seed >= 1, "validation", "gap and pairs_per_seed must be >= 1")
+    need(not v.every or bool(v.seeds), "validation.seeds", "must name at least one drive")
+    need(not v.every or v.seeds is None or d.simulator.seed not in v.seeds or d.source != "simulator",
+         "validation.seeds", f"must not contain the training seed data.simulator.seed = {d.simulator.seed}")
     r = c.runtime
     dev = r.device
     need(dev in ("auto", "cpu", "cuda") or (dev.startswith("cuda:") and dev[5:].isdigit()), "runtime.device",
@@ -512,6 +582,12 @@ def _build(cls: type, data: Any, prefix: str) -> Any:
         if dataclasses.is_dataclass(hint):
             values[name] = _build(hint, {} if value is None else value, f"{prefix}{name}.")
             continue
+        item = _dataclass_items(hint)
+        if item is not None:
+            if not isinstance(value, (list, tuple)):
+                raise ConfigError(f"{prefix}{name} must be a list of mappings, got {value!r}")
+            values[name] = tuple(_build(item, v, f"{prefix}{name}[{k}].") for k, v in enumerate(value))
+            continue
         out = _convert(value, hint)
         if out is _BAD:
             raise ConfigError(f"{prefix}{name} must be {_describe(hint)}, got {value!r}")
@@ -522,6 +598,15 @@ def _build(cls: type, data: Any, prefix: str) -> Any:
         raise
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{where}: {exc}") from None
+
+
+def _dataclass_items(hint: Any) -> type | None:
+    """The dataclass ``D`` of a ``tuple[D, ...]`` hint, else None."""
+    if typing.get_origin(hint) is tuple:
+        args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis and dataclasses.is_dataclass(args[0]):
+            return args[0]
+    return None
 
 
 def _plain(x: Any) -> Any:

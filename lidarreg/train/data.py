@@ -3,15 +3,16 @@
 Every training pair is ``(source (N, C) float32, target (M, C) float32, T (4, 4) float32)``
 with ``T`` mapping source points into the target frame (``docs/conventions.md``). Sources:
 
-* :func:`simulated_pairs`: :class:`lidarreg.sim.SimulatedPairs` in memory (optionally behind
-  a :class:`PairCache` on disk, since an HDL-64 pair costs about 0.7 s to simulate);
+* :func:`simulated_pairs`: :class:`lidarreg.sim.SimulatedPairs` (optionally with its scan
+  cache on disk, since an HDL-64 scan costs about 0.3 s to simulate);
 * :class:`DatasetPairs`: scans of :mod:`lidarreg.datasets` datasets paired by a protocol of
   :mod:`lidarreg.pairs` (:func:`parse_protocol` reads ``frame-gap:10``, ``min-distance:10``).
 
 Randomness is a pure function of ``(seed, step, slot)``: :class:`StepSampler` gives the
 ``B`` pairs of every global step (a seeded permutation per epoch, split evenly over the
-ranks) with the seed of each pair's augmentation, and :class:`AugmentedPairs` applies
-:func:`lidarreg.augment.augment_pair` with that seed. So the data of step ``s`` does not
+ranks) as :class:`PairKey` (pair index, augmentation seed, step), and :class:`AugmentedPairs`
+draws with that seed the frame gap of the curriculum stage of the step, whether the pair is
+swapped, and the augmentation of :func:`lidarreg.augment.augment_pair`. So the data of step ``s`` does not
 depend on how the run was cut into chunks, nor on the number of processes.
 """
 
@@ -23,24 +24,25 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterator, NamedTuple, Sequence
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .config import AugmentConfig, DataConfig, DatasetConfig, SimulatorConfig
+from .config import AugmentConfig, DataConfig, DatasetConfig, SimulatorConfig, StageConfig
 
 __all__ = [
     "AugmentedPairs",
     "DatasetPairs",
-    "PairCache",
+    "PairKey",
     "StepSampler",
     "build_pairs",
     "collate",
     "open_datasets",
     "parse_protocol",
     "simulated_pairs",
+    "stage_at",
     "step_seed",
 ]
 
@@ -171,62 +173,14 @@ def _lidar_model(sensor, model_sensor):
 
 
 def simulated_pairs(cfg: SimulatorConfig, model_sensor=None) -> Dataset:
-    """:class:`lidarreg.sim.SimulatedPairs` of a :class:`SimulatorConfig` (behind a :class:`PairCache`
-    when ``cache_dir`` is set). ``model_sensor``: the model's sensor, used when ``cfg.sensor`` is None."""
+    """:class:`lidarreg.sim.SimulatedPairs` of a :class:`SimulatorConfig` (with its scan cache in
+    ``cache_dir`` when set). ``model_sensor``: the model's sensor, used when ``cfg.sensor`` is None."""
     from lidarreg.sim import SimulatedPairs
 
     sensor = _lidar_model(cfg.sensor, model_sensor)
     gap = cfg.frame_gap if isinstance(cfg.frame_gap, int) else tuple(cfg.frame_gap)
-    pairs = SimulatedPairs(sensor, gap, seed=cfg.seed, length=cfg.length, pairs_per_world=cfg.pairs_per_world,
-                           stride=cfg.stride, dynamic=cfg.dynamic)
-    if cfg.cache_dir is None:
-        return pairs
-    key = {"sensor": dataclasses.asdict(sensor) if not isinstance(sensor, str) else sensor, "frame_gap": gap,
-           "seed": cfg.seed, "pairs_per_world": cfg.pairs_per_world, "stride": cfg.stride, "dynamic": cfg.dynamic}
-    return PairCache(pairs, cfg.cache_dir, key)
-
-
-class PairCache(Dataset):
-    """An on-disk cache of a deterministic pair dataset: item ``i`` is read from
-    ``<root>/<hash of key>/<i>.npz`` if there, else computed and written (atomically).
-
-    ``key`` (JSON-able) must identify the dataset's content: items are shared by every run
-    with the same key (the length is not part of it: pair ``i`` does not depend on it).
-    """
-
-    def __init__(self, dataset: Dataset, root: str | os.PathLike, key: Any) -> None:
-        self.dataset = dataset
-        text = json.dumps(key, sort_keys=True, default=str)
-        self.dir = Path(root) / hashlib.sha256(text.encode()).hexdigest()[:16]
-        self.dir.mkdir(parents=True, exist_ok=True)
-        card = self.dir / "key.json"
-        if not card.exists():
-            card.write_text(text + "\n")
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def path(self, i: int) -> Path:
-        return self.dir / f"{int(i):08d}.npz"
-
-    def __getitem__(self, i: int):
-        path = self.path(i)
-        if path.exists():
-            try:
-                with np.load(path) as f:
-                    return torch.from_numpy(f["source"]), torch.from_numpy(f["target"]), torch.from_numpy(f["T"])
-            except (OSError, ValueError, KeyError):  # a damaged file: simulate again
-                pass
-        src, tgt, T = self.dataset[i][:3]
-        fd, tmp = tempfile.mkstemp(dir=self.dir, prefix=path.stem, suffix=".tmp.npz")
-        os.close(fd)
-        try:
-            np.savez(tmp, source=src.numpy(), target=tgt.numpy(), T=T.numpy())
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        return src, tgt, T
+    return SimulatedPairs(sensor, gap, seed=cfg.seed, length=cfg.length, pairs_per_world=cfg.pairs_per_world,
+                          stride=cfg.stride, dynamic=cfg.dynamic, cache_dir=cfg.cache_dir)
 
 
 def build_pairs(cfg: DataConfig, model_sensor=None) -> Dataset:
@@ -237,27 +191,72 @@ def build_pairs(cfg: DataConfig, model_sensor=None) -> Dataset:
 
 
 # ---------------------------------------------------------------------- augmentation
-class AugmentedPairs(Dataset):
-    """``pairs`` with seeded augmentation: item ``(index, seed)`` is pair ``index`` augmented by
-    :func:`lidarreg.augment.augment_pair` with ``numpy.random.default_rng(seed)`` (a
-    ``SeedSequence``), or as is when augmentation is disabled."""
+class PairKey(NamedTuple):
+    """One element of a step's batch: the pair, the seed of its random draws, the global step."""
 
-    def __init__(self, pairs: Dataset, cfg: AugmentConfig) -> None:
+    index: int
+    seed: np.random.SeedSequence
+    step: int = 0
+
+
+def stage_at(stages: Sequence[StageConfig], step: int) -> dict[str, Any]:
+    """The settings in force at schedule step ``step``: every stage with ``stage.step <= step``
+    applied in order (their non-None fields), as a dict (empty before the first stage)."""
+    out: dict[str, Any] = {}
+    for st in stages:
+        if st.step > step:
+            break
+        out.update({k: v for k, v in dataclasses.asdict(st).items() if k != "step" and v is not None})
+    return out
+
+
+class AugmentedPairs(Dataset):
+    """``pairs`` with seeded randomness: item ``PairKey(index, seed, step)`` is pair ``index``,
+
+    1. at the frame gap of the curriculum stage in force at ``start + step`` (drawn from its
+       range; pair datasets with a ``pair(i, gap, reverse=)`` method, i.e. the simulator),
+    2. swapped with probability ``cfg.swap`` (source and target exchanged, ``T -> T^-1``),
+    3. augmented by :func:`lidarreg.augment.augment_pair` (the stage's yaw / translation
+       ranges replace the config's),
+
+    all drawn from ``numpy.random.default_rng(seed)`` in this order. A plain ``(index, seed)``
+    key counts as step 0. With ``cfg.enabled`` False only steps 1-2 happen.
+    """
+
+    def __init__(self, pairs: Dataset, cfg: AugmentConfig, stages: Sequence[StageConfig] = (), start: int = 0) -> None:
         self.pairs = pairs
         self.cfg = cfg
+        self.stages = tuple(stages)
+        self.start = int(start)
 
     def __len__(self) -> int:
         return len(self.pairs)
 
     def __getitem__(self, key):
-        index, seed = key
-        src, tgt, T = self.pairs[int(index)][:3]
+        index, seed, step = (tuple(key) + (0,))[:3]
+        stage = stage_at(self.stages, self.start + int(step))
+        rng = np.random.default_rng(seed)
+        gap = None
+        if "frame_gap" in stage:
+            g = stage["frame_gap"]
+            lo, hi = (g, g) if isinstance(g, int) else g
+            gap = int(rng.integers(lo, hi + 1))
+        reverse = bool(rng.random() < self.cfg.swap)
+        if hasattr(self.pairs, "pair"):
+            src, tgt, T = self.pairs.pair(int(index), gap, reverse=reverse)[:3]
+        else:
+            src, tgt, T = self.pairs[int(index)][:3]
+            if reverse:
+                from lidarreg.geometry import se3_inverse
+
+                src, tgt, T = tgt, src, se3_inverse(T.double()).to(T.dtype)
         c = self.cfg
         if c.enabled:
             from lidarreg.augment import augment_pair
 
-            src, tgt, T = augment_pair(src, tgt, T, np.random.default_rng(seed), max_yaw_deg=c.max_yaw_deg,
-                                       max_roll_pitch_deg=c.max_roll_pitch_deg, max_translation=c.max_translation,
+            src, tgt, T = augment_pair(src, tgt, T, rng, max_yaw_deg=stage.get("max_yaw_deg", c.max_yaw_deg),
+                                       max_roll_pitch_deg=c.max_roll_pitch_deg,
+                                       max_translation=stage.get("max_translation", c.max_translation),
                                        max_dropout=c.max_dropout, dropout_target=c.dropout_target)
         return src, tgt, T
 
@@ -275,7 +274,7 @@ class StepSampler(torch.utils.data.Sampler):
     at a time (an incomplete last batch is dropped); step ``s`` is batch ``s % n`` of
     epoch ``s // n``. Rank ``r`` of ``W`` takes the ``r``-th of ``W`` contiguous equal
     parts of the global batch. Every element is ``(pair index, augmentation seed)``,
-    the seed depending on ``(seed, step, slot in the global batch)`` only.
+    the seed depending on ``(seed, step, slot in the global batch)`` only: a :class:`PairKey`.
 
     Args:
         length: pairs in the dataset.
@@ -312,18 +311,18 @@ class StepSampler(torch.utils.data.Sampler):
             self._perm = (epoch, perm)
         return self._perm[1]
 
-    def global_batch(self, step: int) -> list[tuple[int, np.random.SeedSequence]]:
+    def global_batch(self, step: int) -> list[PairKey]:
         """All ``B`` elements of global step ``step`` (every rank's part, in rank order)."""
         epoch, b = divmod(int(step), self.steps_per_epoch)
         idx = self._permutation(epoch)[b * self.batch:(b + 1) * self.batch]
-        return [(int(i), step_seed(self.seed, STREAM_AUGMENT, step, j)) for j, i in enumerate(idx)]
+        return [PairKey(int(i), step_seed(self.seed, STREAM_AUGMENT, step, j), int(step)) for j, i in enumerate(idx)]
 
-    def batch_of(self, step: int) -> list[tuple[int, np.random.SeedSequence]]:
+    def batch_of(self, step: int) -> list[PairKey]:
         """This rank's part of global step ``step``."""
         per = self.batch // self.world_size
         return self.global_batch(step)[self.rank * per:(self.rank + 1) * per]
 
-    def __iter__(self) -> Iterator[list[tuple[int, np.random.SeedSequence]]]:
+    def __iter__(self) -> Iterator[list[PairKey]]:
         for step in range(self.start, self.stop):
             yield self.batch_of(step)
 

@@ -240,11 +240,15 @@ class Trainer:
             except (FileNotFoundError, recipes.CheckpointError) as exc:
                 raise ConfigError(f"model.init: {exc}") from None
             try:
-                self.model.load_state_dict(init.state_dict(), strict=True)
+                if config.model.init_partial:
+                    self._load_partial(init.state_dict())
+                else:
+                    self.model.load_state_dict(init.state_dict(), strict=True)
             except RuntimeError as exc:
                 raise ConfigError(f"model.init: {config.model.init} does not fit model {config.model.name}: "
                                   f"{str(exc).splitlines()[0]}") from None
         self.model.to(self.device).train()
+        self.schedule_start = self._schedule_start()
         self.module: nn.Module = _LossModule(self.model)
         if self.world_size > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
@@ -256,8 +260,9 @@ class Trainer:
         o = config.optim
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=o.lr, betas=o.betas, eps=o.eps,
                                           weight_decay=o.weight_decay)
-        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer,
-                                                           lambda s: learning_rate(s, config) / config.optim.lr)
+        start = self.schedule_start
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda s: learning_rate(start + s, config) / config.optim.lr)
         self.amp_dtype = self._amp_dtype()
         self.scaler = torch.amp.GradScaler("cuda") if self.amp_dtype == torch.float16 else None
 
@@ -267,7 +272,18 @@ class Trainer:
         except (FileNotFoundError, ValueError) as exc:
             raise ConfigError(f"data: {exc}") from None
         self.pairs = pairs
-        self.dataset = AugmentedPairs(pairs, config.data.augment)
+        self.dataset = AugmentedPairs(pairs, config.data.augment, config.schedule.stages, self.schedule_start)
+        self.validator = None
+        v = config.validation
+        if v.every and self.is_main:
+            from .data import _lidar_model
+            from .validation import Validator
+
+            sensor = _lidar_model(v.sensor if v.sensor is not None else config.data.simulator.sensor,
+                                  self.model_config.sensor)
+            cache = v.cache_dir if v.cache_dir is not None else config.data.simulator.cache_dir
+            self.validator = Validator(v, sensor, cache)
+        self.best: dict[str, Any] | None = None
         try:
             self.sampler = StepSampler(len(pairs), config.data.batch_size, rt.seed, 0, config.schedule.steps,
                                        rank=self.rank, world_size=self.world_size, shuffle=config.data.shuffle)
@@ -349,6 +365,38 @@ class Trainer:
         s = step_seed(self.config.runtime.seed, STREAM_MODEL, step, self.rank).generate_state(2, np.uint64)
         torch.manual_seed(int(s[0] >> np.uint64(1)))
 
+    def _load_partial(self, tensors: dict[str, Tensor]) -> None:
+        own = self.model.state_dict()
+        fits = {k: v for k, v in tensors.items() if k in own and own[k].shape == v.shape}
+        self.model.load_state_dict(fits, strict=False)
+        fresh = sorted(set(own) - set(fits))
+        skipped = sorted(set(tensors) - set(fits))
+        if (fresh or skipped) and self.is_main:
+            warnings.warn(f"model.init loaded {len(fits)} of {len(own)} tensors; initialised afresh: "
+                          f"{', '.join(fresh) or 'none'}; not used from the checkpoint: {', '.join(skipped) or 'none'}",
+                          stacklevel=3)
+
+    def _schedule_start(self) -> int:
+        """``schedule.start``, or the schedule step recorded in ``model.init`` (0 without one)."""
+        start = self.config.schedule.start
+        if start is not None:
+            return int(start)
+        if not self.config.model.init:
+            return 0
+        from safetensors import safe_open
+
+        with safe_open(str(self.config.model.init), framework="pt", device="cpu") as f:
+            meta = f.metadata() or {}
+        try:
+            return int(meta.get("schedule_step", meta.get("train_step", 0)))
+        except ValueError:
+            return 0
+
+    @property
+    def schedule_step(self) -> int:
+        """The step on the schedule's clock (``schedule_start`` + the steps of this run)."""
+        return self.schedule_start + self.step
+
     # --------------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
         """The checkpoint of this moment (collective in DDP: every rank's RNG states are gathered)."""
@@ -370,6 +418,8 @@ class Trainer:
             "sampler": {**self.sampler.position(self.step), "length": self.sampler.length,
                         "batch": self.sampler.batch, "world_size": self.world_size},
             "window": {"sums": self._window.clone(), "steps": self._window_steps},
+            "schedule_start": self.schedule_start,
+            "best": json.dumps(self.best) if self.best is not None else "",
             "rng": rng,
             "config": self.config.to_dict(),
             "lidarreg_version": lidarreg.__version__,
@@ -402,6 +452,10 @@ class Trainer:
         if self.scaler is not None and state.get("scaler"):
             self.scaler.load_state_dict(state["scaler"])
         self.step = int(state["step"])
+        if int(state.get("schedule_start", self.schedule_start)) != self.schedule_start:
+            raise ConfigError(f"the checkpoint's schedule started at step {state['schedule_start']}, this run's at "
+                              f"{self.schedule_start} (set schedule.start: {state['schedule_start']})")
+        self.best = json.loads(state["best"]) if state.get("best") else None
         self._window = state["window"]["sums"].clone().to(torch.float64)
         self._window_steps = int(state["window"]["steps"])
         rng = state["rng"]
@@ -435,8 +489,39 @@ class Trainer:
         from recipes import save_model
 
         path = self.run_dir / self.config.checkpoint.export
-        return save_model(self.model, path, extra={"train_step": str(self.step),
-                                                   "train_steps": str(self.config.schedule.steps)})
+        return save_model(self.model, path, extra=self._export_meta())
+
+    def _export_meta(self) -> dict[str, str]:
+        return {"train_step": str(self.step), "train_steps": str(self.config.schedule.steps),
+                "schedule_step": str(self.schedule_step)}
+
+    def validate(self) -> dict[str, Any] | None:
+        """Score the model on the validation drives (rank 0, ``validation.every`` > 0); log the result
+        (``metrics.jsonl``: a record with ``"val"``; TensorBoard: ``val/*``) and export a new best
+        model to ``<dir>/best.safetensors`` (its result in ``best.json``)."""
+        if self.validator is None:
+            return None
+        from recipes import save_model
+
+        from .validation import as_scalars, is_better
+
+        t0 = time.monotonic()
+        res = self.validator(self.model)
+        res["seconds"] = time.monotonic() - t0
+        rec = {"step": self.step, "schedule_step": self.schedule_step, "val": res}
+        if is_better(res, self.best):
+            self.best = {"step": self.step, "schedule_step": self.schedule_step, **res}
+            save_model(self.model, self.run_dir / "best.safetensors", extra=self._export_meta())
+            (self.run_dir / "best.json").write_text(json.dumps(self.best, indent=2) + "\n")
+            rec["best"] = True
+        if hasattr(self, "_metrics_path"):
+            with open(self._metrics_path, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+        if self._writer is not None:
+            for k, v in as_scalars(res).items():
+                self._writer.add_scalar(f"val/{k}", v, self.step)
+            self._writer.flush()
+        return res
 
     # ---------------------------------------------------------------------- data
     def batch(self, step: int):
@@ -549,9 +634,12 @@ class Trainer:
                         self._log()
                     if bar is not None:
                         bar.update(1)
-                        lr = learning_rate(self.step - 1, self.config)
+                        lr = learning_rate(self.schedule_step - 1, self.config)
                         bar.set_postfix(loss=f"{float(metrics[0]):.3f}", lr=f"{lr:.2e}")
                     last = self.step == stop_at
+                    every = self.config.validation.every
+                    if every and (self.step % every == 0 or self.step == total):
+                        self.validate()
                     if stop or last or self.step % self.config.checkpoint.every == 0:
                         result.checkpoint = self.save() or result.checkpoint
                     if stop and not last:
@@ -648,7 +736,7 @@ class Trainer:
         rec: dict[str, Any] = {"step": self.step}
         for k, v in zip(METRICS, mean):
             rec[k] = v * n if k == "skipped" else v
-        rec["lr"] = learning_rate(self.step - 1, self.config)
+        rec["lr"] = learning_rate(self.schedule_step - 1, self.config)
         rec["steps"] = self._window_steps
         self._window.zero_()
         self._window_steps = 0

@@ -1,4 +1,5 @@
-"""Plain-PyTorch references of every op: the CPU fallback and the test oracle."""
+"""Plain-PyTorch references of the ops with compiled kernels (``gather_points`` is plain PyTorch
+itself): the CPU fallback and the test oracle."""
 
 from . import knn, range_scatter, window_select_k
 

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# One-shot training of the bundled weights for a fixed number of minutes, from the committed
+# weights (recipes/weights), on whatever device is there (a GPU if torch sees one):
+#
+#   bash benchmarks/train_oneshot.sh OUT MINUTES [--set key=value ...]
+#
+# writes OUT/run (the run folder: metrics.jsonl, TensorBoard, checkpoints, best.safetensors),
+# then OUT/regformer_pp_kitti_sim.safetensors and its JSON card (the best validated model of
+# the run, scored on the held-out simulator drives and reported on the real KITTI frames).
+# The schedules continue from the step the committed weights had reached (schedule.start: null).
+# Rehearse it on a CPU with a few minutes: bash benchmarks/train_oneshot.sh /tmp/oneshot 5
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:?usage: train_oneshot.sh OUT MINUTES [--set key=value ...]}
+MINUTES=${2:?usage: train_oneshot.sh OUT MINUTES [--set key=value ...]}
+shift 2
+mkdir -p "$OUT"
+cp recipes/weights/regformer_pp_kitti_sim.safetensors "$OUT/init.safetensors"
+extra=()
+if python -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 1)"; then
+  # a GPU: bigger batches (the paper's 16), the CPU cores simulate
+  extra=(--set data.batch_size=16 --set data.num_workers=8 --set runtime.amp=bf16)
+fi
+start=$(date +%s)
+python -m lidarreg train configs/regformer_pp_kitti_sim.yaml --out "$OUT/run" --max-minutes "$MINUTES" --no-progress \
+  --set model.init="$OUT/init.safetensors" --set data.simulator.cache_dir="$OUT/cache" \
+  --set checkpoint.export=model.safetensors "${extra[@]}" "$@"
+hours=$(python -c "print(round(($(date +%s) - $start) / 3600, 3))")
+best="$OUT/run/best.safetensors"
+[ -f "$best" ] || best="$OUT/run/model.safetensors"
+python benchmarks/evaluate_bundled.py "$best" --out-dir "$OUT" --run "$OUT/run" --hours "$hours" \
+  --command "bash benchmarks/train_oneshot.sh OUT $MINUTES $*" --budget "$MINUTES minutes from the committed weights"

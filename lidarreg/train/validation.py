@@ -1,0 +1,232 @@
+"""Validation while training: held-out simulated drives, both directions, per-level errors.
+
+:class:`Validator` simulates (once, with an on-disk scan cache) ``pairs_per_seed`` pairs
+``gap`` frames apart of every drive in :attr:`ValidationConfig.seeds`, seeds the training
+data never uses, and scores a model on them in both directions:
+
+* ``rr`` (RTE < 2 m and RRE < 5 deg), ``rte_mean`` / ``rre_mean`` of the successes and
+  ``rte_mean_all`` / ``rre_mean_all`` over all pairs, of the output pose; ``rr_forward`` /
+  ``rr_reverse`` per direction;
+* ``rte_l{l}`` / ``rre_l{l}``: the mean errors of every level's pose (0 finest, 3 the
+  initial pose);
+* the translation diagnostic: ``corr_x`` / ``corr_y`` / ``corr_z``, the correlation of the
+  estimated and the true translation per axis (of the output and, ``_l3``, of the initial
+  pose), and ``constant_rte``, the mean RTE of the best constant translation (the oracle
+  mean of the pairs): a network that has not learned translation is no better than it;
+* the true-pose injection test (``inject_*``): the network run with the true pose given as
+  its initial pose, i.e. what its refiner makes of a perfect start.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from .config import ValidationConfig
+
+__all__ = ["RR_MAX_RRE_DEG", "RR_MAX_RTE_M", "Validator", "as_scalars", "best_key", "is_better", "read_validation", "score_estimates"]
+
+#: the registration-recall thresholds of the simulator benchmarks (KITTI, 10 frames)
+RR_MAX_RTE_M, RR_MAX_RRE_DEG = 2.0, 5.0
+
+
+def _errors(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """RTE (m) and RRE (deg) of (P, 4, 4) estimates against (P, 4, 4) ground truths."""
+    rte = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
+    rel = np.einsum("pji,pjk->pik", est[:, :3, :3], gt[:, :3, :3])
+    cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    return rte, np.degrees(np.arccos(cos))
+
+
+def _corr(a: np.ndarray, b: np.ndarray) -> float | None:
+    return float(np.corrcoef(a, b)[0, 1]) if a.std() > 1e-9 and b.std() > 1e-9 else None
+
+
+def score_estimates(est: np.ndarray, gt: np.ndarray, prefix: str = "") -> dict[str, float | None]:
+    """RR, mean RTE / RRE (of the successes and of all pairs) and the translation diagnostic of
+    (P, 4, 4) estimates against (P, 4, 4) ground truths; keys start with ``prefix``."""
+    rte, rre = _errors(est, gt)
+    ok = (rte < RR_MAX_RTE_M) & (rre < RR_MAX_RRE_DEG)
+    out: dict[str, float | None] = {
+        "rr": float(ok.mean()),
+        "rte_mean": float(rte[ok].mean()) if ok.any() else None,
+        "rre_mean": float(rre[ok].mean()) if ok.any() else None,
+        "rte_mean_all": float(rte.mean()),
+        "rre_mean_all": float(rre.mean()),
+    }
+    for i, axis in enumerate("xyz"):
+        out[f"corr_{axis}"] = _corr(est[:, i, 3], gt[:, i, 3])
+    return {f"{prefix}{k}": v for k, v in out.items()}
+
+
+class Validator:
+    """The validation set of a :class:`ValidationConfig` and its scoring (see the module docstring).
+
+    Args:
+        cfg: the validation settings.
+        sensor: a simulator preset name or :class:`lidarreg.sim.LidarModel`.
+        cache_dir: folder of the scan cache (None: simulate every time the set is built).
+        batch: pairs per forward pass.
+    """
+
+    def __init__(self, cfg: ValidationConfig, sensor: Any, cache_dir: str | os.PathLike | None = None,
+                 batch: int = 4) -> None:
+        self.cfg = cfg
+        self.sensor = sensor
+        self.cache_dir = None if cache_dir is None else Path(cache_dir)
+        self.batch = int(batch)
+        self._pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray, str]] | None = None
+
+    # ------------------------------------------------------------------- the set
+    def _scan(self, sim, seed: int, frame: int, traj) -> tuple[np.ndarray, np.ndarray]:
+        path = None
+        if self.cache_dir is not None:
+            import dataclasses
+
+            model = self.sensor if isinstance(self.sensor, str) else dataclasses.asdict(self.sensor)
+            key = json.dumps({"format": "val-scans-1", "sensor": model, "seed": int(seed)}, sort_keys=True, default=str)
+            folder = self.cache_dir / ("val_" + hashlib.sha256(key.encode()).hexdigest()[:16])
+            folder.mkdir(parents=True, exist_ok=True)
+            path = folder / f"f{int(frame):05d}.npz"
+            if path.exists():
+                try:
+                    with np.load(path) as f:
+                        return f["points"], f["pose"]
+                except (OSError, ValueError, KeyError):
+                    pass
+        scan = sim.scan(int(frame), traj)
+        if path is not None:
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
+            os.close(fd)
+            try:
+                np.savez(tmp, points=scan.points, pose=scan.pose)
+                os.replace(tmp, path)
+            finally:
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
+        return scan.points, scan.pose
+
+    def pairs(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, str]]:
+        """``[(source (N, 4), target (M, 4), T (4, 4) float64, "forward" | "reverse"), ...]``."""
+        if self._pairs is None:
+            from lidarreg.sim import Simulator
+
+            c = self.cfg
+            spacing = c.gap + 5
+            out = []
+            for seed in c.seeds:
+                sim = Simulator(self.sensor, seed=int(seed))
+                traj = sim.trajectory(c.pairs_per_seed * spacing + c.gap + 1)
+                for k in range(c.pairs_per_seed):
+                    a, b = k * spacing, k * spacing + c.gap
+                    (ps, Ps), (pt, Pt) = self._scan(sim, seed, a, traj), self._scan(sim, seed, b, traj)
+                    T = np.linalg.inv(Pt) @ Ps
+                    out.append((ps, pt, T, "forward"))
+                    if c.both_directions:
+                        out.append((pt, ps, np.linalg.inv(T), "reverse"))
+            self._pairs = out
+        return self._pairs
+
+    # ------------------------------------------------------------------ scoring
+    @torch.no_grad()
+    def _run(self, model, pairs, inject: bool) -> list[np.ndarray]:
+        """(P, 4, 4) estimates of every level (finest first) of ``model`` on ``pairs``."""
+        from lidarreg.geometry import se3_to_qt
+
+        levels: list[list[np.ndarray]] | None = None
+        for i in range(0, len(pairs), self.batch):
+            chunk = pairs[i:i + self.batch]
+            src = [torch.from_numpy(np.ascontiguousarray(p[0][:, :3])) for p in chunk]
+            tgt = [torch.from_numpy(np.ascontiguousarray(p[1][:, :3])) for p in chunk]
+            kwargs = {}
+            if inject:
+                q, t = se3_to_qt(torch.from_numpy(np.stack([p[2] for p in chunk])).float().to(model.device))
+                kwargs["init_pose"] = (q, t)
+            out = model(src, tgt, **kwargs)
+            transforms = list(getattr(out, "transforms", None) or [out.transform])
+            if levels is None:
+                levels = [[] for _ in transforms]
+            for lv, T in enumerate(transforms):
+                levels[lv].append(T.detach().double().cpu().numpy())
+        return [np.concatenate(v) for v in (levels or [])]
+
+    def __call__(self, model) -> dict[str, float | None]:
+        """Score ``model`` (a RegFormer-style network; restored to its train/eval mode after)."""
+        pairs = self.pairs()
+        gt = np.stack([p[2] for p in pairs])
+        was_training = model.training
+        model.eval()
+        try:
+            levels = self._run(model, pairs, inject=False)
+            output_level = int(getattr(getattr(model, "config", None), "output_level", 0))
+            est = levels[output_level if output_level < len(levels) else 0]
+            res = score_estimates(est, gt)
+            res["pairs"] = len(pairs)
+            direction = np.array([p[3] for p in pairs])
+            for d in ("forward", "reverse"):
+                if (direction == d).any():
+                    res[f"rr_{d}"] = score_estimates(est[direction == d], gt[direction == d])["rr"]
+            for lv, T in enumerate(levels):
+                rte, rre = _errors(T, gt)
+                res[f"rte_l{lv}"], res[f"rre_l{lv}"] = float(rte.mean()), float(rre.mean())
+            if len(levels) > 1:
+                coarse = score_estimates(levels[-1], gt)
+                for axis in "xyz":
+                    res[f"corr_{axis}_l{len(levels) - 1}"] = coarse[f"corr_{axis}"]
+            t_gt = gt[:, :3, 3]
+            res["constant_rte"] = float(np.linalg.norm(t_gt - t_gt.mean(0), axis=1).mean())
+            if self.cfg.inject_true_pose:
+                try:
+                    inj = self._run(model, pairs, inject=True)
+                except TypeError:  # a network without an init_pose argument
+                    inj = None
+                if inj:
+                    sc = score_estimates(inj[output_level if output_level < len(inj) else 0], gt, "inject_")
+                    res.update({k: sc[k] for k in ("inject_rr", "inject_rte_mean_all", "inject_rre_mean_all")})
+        finally:
+            model.train(was_training)
+        return res
+
+
+def best_key(metrics: dict[str, Any]) -> tuple[float, float]:
+    """Ordering of validation results: higher RR first, then lower mean RTE over all pairs."""
+    return (float(metrics.get("rr") or 0.0), -float(metrics.get("rte_mean_all") or float("inf")))
+
+
+def is_better(new: dict[str, Any], old: dict[str, Any] | None) -> bool:
+    """Whether validation result ``new`` beats ``old`` (None: no result yet)."""
+    return old is None or best_key(new) > best_key(old)
+
+
+def as_scalars(metrics: dict[str, Any], keys: Sequence[str] | None = None) -> dict[str, float]:
+    """The finite numeric entries of a validation result (for TensorBoard)."""
+    out = {}
+    for k, v in metrics.items():
+        if (keys is None or k in keys) and isinstance(v, (int, float)) and np.isfinite(v):
+            out[k] = float(v)
+    return out
+
+
+def read_validation(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """The validation records of a run (its ``metrics.jsonl``, or the run folder): one dict per
+    validation, ``step`` and ``schedule_step`` merged into the results, in step order. Records
+    of a run that was rolled back are those that ``metrics.jsonl`` still holds."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "metrics.jsonl"
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(rec, dict) and "val" in rec:
+            out.append({"step": rec["step"], "schedule_step": rec.get("schedule_step", rec["step"]), **rec["val"]})
+    return sorted(out, key=lambda r: r["step"])
