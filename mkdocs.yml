@@ -67,6 +67,7 @@ nav:
   - Point files: io.md
   - Datasets: datasets.md
   - Simulator: simulator.md
+  - Models: models.md
   - Recipes: recipes.md
   - Evaluation: evaluation.md
   - Training: training.md
@@ -84,21 +85,24 @@ nav:
       - Loss: loss.md
   - API reference:
       - lidarreg: api/lidarreg.md
-      - lidarreg modules: api/lidarreg_modules.md
-      - lidarreg.io: api/io.md
-      - lidarreg.geometry: api/geometry.md
-      - lidarreg.datasets: api/datasets.md
-      - lidarreg.pairs: api/pairs.md
-      - lidarreg.refine: api/refine.md
-      - lidarreg.augment: api/augment.md
+      - lidarreg.layers: api/layers.md
+      - lidarreg.models: api/models.md
       - lidarreg.backbones: api/backbones.md
-      - lidarreg.sim: api/sim.md
+      - lidarreg.geometry: api/geometry.md
+      - lidarreg.data: api/data.md
+      - lidarreg.data.io: api/io.md
+      - lidarreg.data.datasets: api/datasets.md
+      - lidarreg.data.pairs: api/pairs.md
+      - lidarreg.data.augment: api/augment.md
+      - lidarreg.data.sim: api/sim.md
       - lidarreg.train: api/train.md
-      - lidarreg.metrics: api/metrics.md
-      - lidarreg.odometry: api/odometry.md
-      - lidarreg.evaluate: api/evaluate.md
-      - lidarreg.baselines: api/baselines.md
-      - lidarreg.plots: api/plots.md
+      - lidarreg.evaluation: api/evaluation.md
+      - lidarreg.evaluation.metrics: api/metrics.md
+      - lidarreg.evaluation.harness: api/harness.md
+      - lidarreg.evaluation.odometry: api/odometry.md
+      - lidarreg.evaluation.baselines: api/baselines.md
+      - lidarreg.evaluation.ground_truth: api/ground_truth.md
+      - lidarreg.evaluation.plots: api/plots.md
       - lidarreg.cli: api/cli.md
       - lidarreg_ops: api/lidarreg_ops.md
       - recipes: api/recipes.md

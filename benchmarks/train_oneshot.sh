@@ -8,7 +8,8 @@
 # then OUT/regformer_pp_kitti_sim.safetensors and its JSON card (the best validated model of
 # the run, scored on the held-out simulator drives and reported on the real KITTI frames).
 # The schedules continue from the step the committed weights had reached (schedule.start: null).
-# Rehearse it on a CPU with a few minutes: bash benchmarks/train_oneshot.sh /tmp/oneshot 5
+# Rehearse it on a CPU with a few minutes and a small evaluation:
+#   EVAL_ARGS="--seeds 1000 --frames 14" bash benchmarks/train_oneshot.sh /tmp/oneshot 3 --set validation.pairs_per_seed=1
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:?usage: train_oneshot.sh OUT MINUTES [--set key=value ...]}
@@ -28,5 +29,6 @@ python -m lidarreg train configs/regformer_pp_kitti_sim.yaml --out "$OUT/run" --
 hours=$(python -c "print(round(($(date +%s) - $start) / 3600, 3))")
 best="$OUT/run/best.safetensors"
 [ -f "$best" ] || best="$OUT/run/model.safetensors"
-python benchmarks/evaluate_bundled.py "$best" --out-dir "$OUT" --run "$OUT/run" --hours "$hours" \
+# shellcheck disable=SC2086
+python benchmarks/evaluate_bundled.py "$best" --out-dir "$OUT" --run "$OUT/run" --hours "$hours" ${EVAL_ARGS:-} \
   --command "bash benchmarks/train_oneshot.sh OUT $MINUTES $*" --budget "$MINUTES minutes from the committed weights"

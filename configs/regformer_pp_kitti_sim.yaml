@@ -23,8 +23,8 @@ data:
     sensor: hdl64
     frame_gap: 10
     seed: 0
-    length: 4000
-    pairs_per_world: 4
+    length: 1000
+    pairs_per_world: 2
     stride: 25
     dynamic: true
     cache_dir: .cache/sim_scans

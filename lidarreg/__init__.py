@@ -1,33 +1,72 @@
 """lidarreg: reusable PyTorch layers for learned LiDAR point-cloud registration.
 
-The layers of RegFormer / RegFormer++ as independent modules that share the ops
-of :mod:`lidarreg_ops`. Data flow (docs/conventions.md)::
+The layers of RegFormer / RegFormer++ as independent modules that share the ops of
+:mod:`lidarreg_ops`, and everything around a registration network: the model protocol and
+registry, data, training and evaluation. Data flow of RegFormer++ (docs/conventions.md)::
 
     points ─RangeProjection─▶ RangeImage ─KernelPatchEmbedding─▶ PointSwinStage ×3
       ─BijectiveAssociation─▶ FE ─FeatureOT─▶ ME ─PoseHead─▶ (q3, t3)
       ─PWCPoseRefiner─▶ (q0, t0) ... ─RegistrationLoss
 
-Subpackages: :mod:`lidarreg.io` (point files), :mod:`lidarreg.datasets`,
-:mod:`lidarreg.geometry`, :mod:`lidarreg.pairs`, :mod:`lidarreg.augment`,
-:mod:`lidarreg.refine`, :mod:`lidarreg.sim`.
+The package is layered ``lidarreg_ops`` ← ``lidarreg`` ← ``recipes`` (the published
+networks):
+
+* :mod:`lidarreg.layers`: the network layers, one concept per module;
+  :mod:`lidarreg.backbones`: feature-pyramid backbones built from them;
+* :mod:`lidarreg.models`: the model protocol (:class:`RegistrationOutput`,
+  :func:`register`), the registry (:func:`register_model`, :func:`create_model`) and
+  checkpoints (:func:`save_model`, :func:`load_model`);
+* :mod:`lidarreg.data`: point files, datasets, pair protocols, augmentation, the simulator;
+* :mod:`lidarreg.train`: training; :mod:`lidarreg.evaluation`: metrics, the harness,
+  odometry, classical baselines, ground-truth refinement, plots; :mod:`lidarreg.cli`: the
+  ``lidarreg`` command;
+* :mod:`lidarreg.geometry` (poses and quaternions) and :mod:`lidarreg.sensors` (sensor
+  presets) are shared by all of them.
+
+Importing ``lidarreg`` is cheap: the names below load their module on first use (so
+``lidarreg --help`` does not import torch). ``lidarreg.io``, ``lidarreg.datasets``,
+``lidarreg.sim``, ``lidarreg.pairs``, ``lidarreg.augment`` and ``lidarreg.metrics`` are
+aliases of their modules in :mod:`lidarreg.data` and :mod:`lidarreg.evaluation`.
 """
 
-from . import geometry, io
-from .association import AllToAllGathering, BATOutput, BijectiveAssociation
-from .cost_volume import ASSOCIATIONS, FlowEmbedding3DFlow, PWCLOCostVolume, create_association
-from .embedding import KernelPatchEmbedding
-from .loss import RegistrationLoss, RegistrationLossOutput
-from .masks import ProjectionMask, downsample_mask, mask_from_xyz, window_partition, window_reverse
-from .optimal_transport import FeatureOT, log_sinkhorn
-from .pose import PoseHead
-from .procrustes import ProcrustesPoseHead, soft_correspondences, weighted_procrustes
-from .projection import RangeProjection, RingRecoveryError, recover_rings, reproject
-from .range_image import ProjectionStats, RangeImage
-from .refinement import AttentiveCostVolume, PWCPoseRefiner, PyramidLevel, RefinerOutput, SetUpConv
-from .sensors import SENSOR_PRESETS, Sensor, get_sensor, list_sensors
-from .swin import PatchMerging, PointSwinBlock, PointSwinStage, WindowAttention
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
+
+#: public name -> the module that defines it (loaded on first access, PEP 562)
+_EXPORTS: dict[str, str] = {
+    # layers
+    **dict.fromkeys(("ASSOCIATIONS", "create_association"), "lidarreg.layers.association"),
+    **dict.fromkeys(("AllToAllGathering", "BATOutput", "BijectiveAssociation"), "lidarreg.layers.bat"),
+    **dict.fromkeys(("AttentiveCostVolume", "FlowEmbedding3DFlow", "PWCLOCostVolume"), "lidarreg.layers.cost_volume"),
+    "KernelPatchEmbedding": "lidarreg.layers.embedding",
+    **dict.fromkeys(("RegistrationLoss", "RegistrationLossOutput"), "lidarreg.layers.loss"),
+    **dict.fromkeys(("ProjectionMask", "downsample_mask", "mask_from_xyz", "window_partition", "window_reverse"),
+                    "lidarreg.layers.masks"),
+    **dict.fromkeys(("FeatureOT", "log_sinkhorn"), "lidarreg.layers.optimal_transport"),
+    "PoseHead": "lidarreg.layers.pose",
+    **dict.fromkeys(("ProcrustesPoseHead", "soft_correspondences", "weighted_procrustes"), "lidarreg.layers.procrustes"),
+    **dict.fromkeys(("RangeProjection", "RingRecoveryError", "recover_rings", "reproject"), "lidarreg.layers.projection"),
+    "PyramidLevel": "lidarreg.layers.pyramid",
+    **dict.fromkeys(("ProjectionStats", "RangeImage"), "lidarreg.layers.range_image"),
+    **dict.fromkeys(("PWCPoseRefiner", "RefinerOutput", "SetUpConv"), "lidarreg.layers.refinement"),
+    **dict.fromkeys(("PatchMerging", "PointSwinBlock", "PointSwinStage", "WindowAttention"), "lidarreg.layers.swin"),
+    # sensors
+    **dict.fromkeys(("SENSOR_PRESETS", "Sensor", "get_sensor", "list_sensors"), "lidarreg.sensors"),
+    # the model protocol, the registry, checkpoints
+    **dict.fromkeys(("RegistrationModel", "RegistrationOutput", "register"), "lidarreg.models.protocol"),
+    **dict.fromkeys(("create_model", "list_models", "list_pretrained", "register_model"), "lidarreg.models.registry"),
+    **dict.fromkeys(("CheckpointError", "load_model", "save_model"), "lidarreg.models.checkpoint"),
+}
+
+#: subpackages and modules reachable as attributes (``lidarreg.geometry``), imported on first access
+_SUBMODULES = frozenset({
+    "augment", "backbones", "cli", "data", "datasets", "evaluation", "geometry", "io", "layers", "metrics", "models",
+    "pairs", "sensors", "sim", "train",
+})
 
 __all__ = [
     "ASSOCIATIONS",
@@ -35,6 +74,7 @@ __all__ = [
     "AttentiveCostVolume",
     "BATOutput",
     "BijectiveAssociation",
+    "CheckpointError",
     "FeatureOT",
     "FlowEmbedding3DFlow",
     "KernelPatchEmbedding",
@@ -53,6 +93,8 @@ __all__ = [
     "RefinerOutput",
     "RegistrationLoss",
     "RegistrationLossOutput",
+    "RegistrationModel",
+    "RegistrationOutput",
     "RingRecoveryError",
     "SENSOR_PRESETS",
     "Sensor",
@@ -60,17 +102,61 @@ __all__ = [
     "WindowAttention",
     "__version__",
     "create_association",
+    "create_model",
     "downsample_mask",
     "geometry",
     "get_sensor",
     "io",
+    "list_models",
+    "list_pretrained",
     "list_sensors",
+    "load_model",
     "log_sinkhorn",
     "mask_from_xyz",
     "recover_rings",
+    "register",
+    "register_model",
     "reproject",
+    "save_model",
     "soft_correspondences",
     "weighted_procrustes",
     "window_partition",
     "window_reverse",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is not None:
+        value = getattr(importlib.import_module(module), name)
+        globals()[name] = value
+        return value
+    if name in _SUBMODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__) | _SUBMODULES)
+
+
+if TYPE_CHECKING:  # what static analysis (type checkers, the API reference) sees
+    from . import geometry, io
+    from .layers.association import ASSOCIATIONS, create_association
+    from .layers.bat import AllToAllGathering, BATOutput, BijectiveAssociation
+    from .layers.cost_volume import AttentiveCostVolume, FlowEmbedding3DFlow, PWCLOCostVolume
+    from .layers.embedding import KernelPatchEmbedding
+    from .layers.loss import RegistrationLoss, RegistrationLossOutput
+    from .layers.masks import ProjectionMask, downsample_mask, mask_from_xyz, window_partition, window_reverse
+    from .layers.optimal_transport import FeatureOT, log_sinkhorn
+    from .layers.pose import PoseHead
+    from .layers.procrustes import ProcrustesPoseHead, soft_correspondences, weighted_procrustes
+    from .layers.projection import RangeProjection, RingRecoveryError, recover_rings, reproject
+    from .layers.pyramid import PyramidLevel
+    from .layers.range_image import ProjectionStats, RangeImage
+    from .layers.refinement import PWCPoseRefiner, RefinerOutput, SetUpConv
+    from .layers.swin import PatchMerging, PointSwinBlock, PointSwinStage, WindowAttention
+    from .models.checkpoint import CheckpointError, load_model, save_model
+    from .models.protocol import RegistrationModel, RegistrationOutput, register
+    from .models.registry import create_model, list_models, list_pretrained, register_model
+    from .sensors import SENSOR_PRESETS, Sensor, get_sensor, list_sensors

@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 
 __all__ = [
+    "as_transforms",
     "compose_qt",
     "matrix_to_quat",
     "quat_conj",
@@ -40,6 +42,20 @@ __all__ = [
 ]
 
 _FLOATS = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+
+
+def as_transforms(T: object, name: str = "T") -> np.ndarray:
+    """A (4, 4) or (N, 4, 4) array-like of transforms as a float64 numpy array of shape (N, 4, 4).
+
+    Raises:
+        ValueError: another shape (the message names ``name``).
+    """
+    a = np.asarray(T, dtype=np.float64)
+    if a.ndim == 2:
+        a = a[None]
+    if a.ndim != 3 or a.shape[1:] != (4, 4):
+        raise ValueError(f"{name}: expected a (4, 4) or (N, 4, 4) transform array, got shape {a.shape}")
+    return a
 
 
 def _check(name: str, x: object, shape: str, *, last: int | None = None, min_dim: int = 1,

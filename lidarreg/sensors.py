@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 __all__ = ["Sensor", "SENSOR_PRESETS", "get_sensor", "list_sensors"]
 
@@ -105,15 +107,21 @@ def list_sensors() -> list[str]:
     return sorted(SENSOR_PRESETS)
 
 
-def get_sensor(name: str | Sensor) -> Sensor:
-    """A sensor preset by name (case-insensitive); a :class:`Sensor` is returned as is.
+def get_sensor(name: str | Sensor | Mapping[str, Any]) -> Sensor:
+    """A sensor preset by name (case-insensitive); a :class:`Sensor` is returned as is, and a
+    mapping of its fields (from JSON or YAML, e.g. a checkpoint's keyword arguments) built.
 
     Raises:
-        ValueError: an unknown name (the message lists the presets).
-        TypeError: neither a string nor a Sensor.
+        ValueError: an unknown name (the message lists the presets), or bad field values.
+        TypeError: neither a string, a Sensor nor a mapping of Sensor fields.
     """
     if isinstance(name, Sensor):
         return name
+    if isinstance(name, Mapping):
+        try:
+            return Sensor(**name)
+        except TypeError as exc:
+            raise TypeError(f"sensor: {exc}") from None
     if not isinstance(name, str):
         raise TypeError(f"sensor must be a preset name or a lidarreg.Sensor, got {type(name).__name__}")
     key = name.strip().lower()

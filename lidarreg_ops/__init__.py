@@ -18,7 +18,7 @@ can run, else the reference.
 """
 
 from ._backend import BACKENDS, BackendUnavailableError
-from ._build import LidarregOpsBuildWarning, build, cache_dir, extension_status
+from ._build import LidarregOpsBuildWarning, build, cache_dir, ensure_loaded, extension_status
 from .gather import gather_points
 from .knn import knn_points, radius_search
 from .range_scatter import range_scatter
@@ -30,6 +30,7 @@ __all__ = [
     "LidarregOpsBuildWarning",
     "build",
     "cache_dir",
+    "ensure_loaded",
     "extension_status",
     "gather_points",
     "knn_points",

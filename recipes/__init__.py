@@ -1,8 +1,21 @@
 """recipes: the published networks composed from the lidarreg layers.
 
-``recipes.create_model("regformer_pp_kitti", **overrides)`` builds a network by name,
-``recipes.list_models()`` lists the names, ``recipes.load_model(path)`` reads a checkpoint.
+RegFormer, RegFormer++ and every ablation of the paper's Tables 9-12 are registered
+builders in the model registry of :mod:`lidarreg.models` (``recipes`` is loaded through the
+``lidarreg.models`` entry point, so ``lidarreg train`` and the commands know them by name):
+
+* ``recipes.create_model("regformer_pp_kitti", ot_iters=20)`` builds a network by name
+  (keyword arguments: fields of :class:`RegFormerConfig`); ``pretrained=True`` loads the
+  bundled weights of a model that has them;
+* ``recipes.list_models("regformer_pp_*")`` lists names (shell wildcards),
+  ``recipes.list_pretrained()`` the bundled weights;
+* ``recipes.save_model(model, path)`` / ``recipes.load_model(path)`` write and read a
+  checkpoint of any registered network;
+* ``@recipes.register_model`` registers a network of your own (a builder function returning
+  an ``nn.Module`` that follows the model protocol, ``docs/models.md``).
 """
+
+from lidarreg.models import RegistrationOutput, register_model
 
 from . import models  # noqa: F401  (registers the recipes)
 from .checkpoint import CheckpointError, load_model, save_model
@@ -10,8 +23,8 @@ from .configs import RegFormerConfig
 from .models import ABLATIONS
 from .parts import ASSOCIATION_BUILDERS, BACKBONE_BUILDERS
 from .pretrained import PRETRAINED, load_pretrained, pretrained_card, pretrained_path
-from .regformer_pp import RegFormer, RegistrationOutput
-from .registry import create_model, get_config, list_models, register_model
+from .regformer_pp import RegFormer
+from .registry import create_model, get_config, list_models, list_pretrained
 
 __all__ = [
     "ABLATIONS",
@@ -25,6 +38,7 @@ __all__ = [
     "create_model",
     "get_config",
     "list_models",
+    "list_pretrained",
     "load_model",
     "load_pretrained",
     "pretrained_card",

@@ -15,7 +15,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Optional, Union
 
-from lidarreg import Sensor, get_sensor
+from lidarreg.sensors import Sensor, get_sensor
 
 __all__ = ["RegFormerConfig"]
 
@@ -133,6 +133,8 @@ class RegFormerConfig:
         unknown = sorted(set(overrides) - set(self.keys()))
         if unknown:
             raise TypeError(f"unknown config key(s) {', '.join(unknown)}; valid keys: {', '.join(self.keys())}")
+        if isinstance(overrides.get("sensor"), dict):  # a mapping of Sensor fields (JSON, YAML)
+            overrides = {**overrides, "sensor": _sensor_from_dict(overrides["sensor"])}
         values = {k: _coerce(v, _hints()[k]) for k, v in overrides.items()}
         return dataclasses.replace(self, **values)
 
@@ -154,9 +156,16 @@ class RegFormerConfig:
         values = {}
         for k, v in data.items():
             if k == "sensor" and isinstance(v, dict):
-                v = Sensor(**v)
+                v = _sensor_from_dict(v)
             values[k] = _coerce(v, _hints()[k])
         return cls(**values)
+
+
+def _sensor_from_dict(data: dict[str, Any]) -> Sensor:
+    try:
+        return Sensor(**data)
+    except TypeError as exc:
+        raise TypeError(f"config key 'sensor': {exc}") from None
 
 
 @typing.no_type_check

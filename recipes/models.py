@@ -5,12 +5,17 @@ its pose head regresses the pose directly from the motion embedding FE (Sec. 1, 
 Everything else -- projection, kernel patch embedding, Point Swin Transformer, BAT,
 PWC refinement, loss -- is shared (the RegFormer++ paper adds the OT module and details
 of the CUDA patch embedding and network settings, which RegFormer already used).
+
+Every recipe is a registered builder (:func:`recipes.registry.regformer_recipe`):
+``recipes.create_model("regformer_pp_kitti", ot_iters=20)`` builds
+``RegFormer(config.override(ot_iters=20))``, and ``recipes.models.regformer_pp_kitti(...)``
+is the same function.
 """
 
 from __future__ import annotations
 
 from .configs import RegFormerConfig
-from .registry import register_model
+from .registry import regformer_recipe
 
 __all__: list[str] = []
 
@@ -20,27 +25,27 @@ def _base(sensor: str, feature_ot: bool, description: str) -> RegFormerConfig:
 
 
 # ----------------------------------------------------------------- the networks
-@register_model("regformer_pp_kitti", "RegFormer++, KITTI (Table 3)")
+@regformer_recipe(paper_ref="RegFormer++, KITTI (Table 3)")
 def regformer_pp_kitti() -> RegFormerConfig:
     return _base("hdl64", True, "RegFormer++ for KITTI HDL-64E scans, 64x1792")
 
 
-@register_model("regformer_kitti", "RegFormer (ICCV 2023), KITTI")
+@regformer_recipe(paper_ref="RegFormer (ICCV 2023), KITTI")
 def regformer_kitti() -> RegFormerConfig:
     return _base("hdl64", False, "RegFormer for KITTI HDL-64E scans, 64x1792 (no FeatureOT)")
 
 
-@register_model("regformer_pp_nuscenes", "RegFormer++, nuScenes (Table 4)")
+@regformer_recipe(paper_ref="RegFormer++, nuScenes (Table 4)")
 def regformer_pp_nuscenes() -> RegFormerConfig:
     return _base("hdl32", True, "RegFormer++ for nuScenes HDL-32E scans, 32x1792")
 
 
-@register_model("regformer_nuscenes", "RegFormer (ICCV 2023), nuScenes")
+@regformer_recipe(paper_ref="RegFormer (ICCV 2023), nuScenes")
 def regformer_nuscenes() -> RegFormerConfig:
     return _base("hdl32", False, "RegFormer for nuScenes HDL-32E scans, 32x1792 (no FeatureOT)")
 
 
-@register_model("regformer_pp_argoverse", "RegFormer++, Argoverse (Table 6)")
+@regformer_recipe(paper_ref="RegFormer++, Argoverse (Table 6)")
 def regformer_pp_argoverse() -> RegFormerConfig:
     return _base("av2", True, "RegFormer++ for Argoverse 2 (two stacked VLP-32C, 64x1792, up_lidar frame)")
 
@@ -48,10 +53,9 @@ def regformer_pp_argoverse() -> RegFormerConfig:
 # ----------------------------------------- the correspondence (Procrustes) pose head
 def _procrustes(name: str, base, description: str) -> None:
     def make() -> RegFormerConfig:
-        return base().override(pose_head="procrustes", description=description)
+        return base.make_config().override(pose_head="procrustes", description=description)
 
-    make.__name__ = name
-    register_model(name, "not in the paper: initial pose by weighted Procrustes (docs/procrustes.md)")(make)
+    regformer_recipe(make, name=name, paper_ref="not in the paper: initial pose by weighted Procrustes (docs/procrustes.md)")
 
 
 #: the networks with the Procrustes head instead of the regression head: (name, base, description)
@@ -68,10 +72,9 @@ for _name, _builder, _desc in PROCRUSTES_VARIANTS:
 # ------------------------------------------------------------------ ablations
 def _ablation(name: str, ref: str, description: str, **changes) -> None:
     def make() -> RegFormerConfig:
-        return regformer_pp_kitti().override(description=description, **changes)
+        return regformer_pp_kitti.make_config().override(description=description, **changes)
 
-    make.__name__ = name
-    register_model(name, ref)(make)
+    regformer_recipe(make, name=name, paper_ref=ref)
 
 
 #: every ablation of Tables 9-12: (recipe name, table row, description, config changes)

@@ -11,7 +11,7 @@ from typing import Callable
 
 from torch import nn
 
-from lidarreg import AllToAllGathering, BijectiveAssociation
+from lidarreg.layers import AllToAllGathering, BijectiveAssociation
 from lidarreg.backbones import Backbone, create_backbone
 
 from .configs import RegFormerConfig
@@ -52,7 +52,7 @@ def _bat(cfg: RegFormerConfig, dim: int) -> nn.Module:
 
 def _cost_volume(name: str) -> Callable[[RegFormerConfig, int], nn.Module]:
     def build(cfg: RegFormerConfig, dim: int) -> nn.Module:
-        from lidarreg.cost_volume import create_association
+        from lidarreg.layers.association import create_association
 
         return create_association(name, dim=dim)
 

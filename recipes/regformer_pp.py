@@ -12,56 +12,35 @@ There is no model code here beyond the composition: every box is a layer of
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Sequence
-
 import numpy as np
 import torch
 from einops import rearrange
 from torch import Tensor, nn
 
-from lidarreg import (FeatureOT, PoseHead, ProcrustesPoseHead, PWCPoseRefiner, PyramidLevel, RangeImage, RangeProjection,
-                      RegistrationLoss, log_sinkhorn, soft_correspondences)
 from lidarreg.geometry import se3_from_qt, se3_to_qt
+from lidarreg.layers import (FeatureOT, PoseHead, ProcrustesPoseHead, PWCPoseRefiner, PyramidLevel, RangeImage,
+                             RangeProjection, RegistrationLoss, log_sinkhorn, soft_correspondences)
+from lidarreg.models import ModelSpec, RegistrationModel, RegistrationOutput, model_spec
 
 from .configs import RegFormerConfig
 from .parts import build_association, build_backbone
 
-__all__ = ["RegFormer", "RegistrationOutput"]
-
-
-@dataclass
-class RegistrationOutput:
-    """What a RegFormer network returns.
-
-    Attributes:
-        transform: (B, 4, 4) the pose that maps source points into the target frame
-            (of level ``config.output_level``, 0 = the finest, by default).
-        poses: ``[(q0, t0), (q1, t1), (q2, t2), (q3, t3)]``, finest first; q (B, 4) unit
-            (w, x, y, z), t (B, 3).
-        transforms: the four poses as (B, 4, 4), finest first.
-        attention: (B, h3, w3) mean attention weight of the initial pose head per level-3
-            pixel (the paper's Fig. 10), when asked for; else None.
-    """
-
-    transform: Tensor
-    poses: list[tuple[Tensor, Tensor]]
-    transforms: list[Tensor]
-    attention: Tensor | None = None
+__all__ = ["RegFormer"]
 
 
 def _flat(x: Tensor) -> Tensor:
     return rearrange(x, "b h w c -> b (h w) c")
 
 
-class RegFormer(nn.Module):
+class RegFormer(RegistrationModel, nn.Module):
     """A RegFormer / RegFormer++ network built from a :class:`RegFormerConfig`.
 
     ``model(source, target)`` takes a batch: two lists of (N_i, 3+) point tensors or
     arrays (x, y, z first), or two :class:`lidarreg.RangeImage`, and returns a
-    :class:`RegistrationOutput`. ``model.register(source, target)`` registers one pair
-    and returns its (4, 4). ``model.loss(output, T_gt)`` is the multi-level loss of
-    Sec. 3.8 (its learnable weights k_t, k_r are parameters of the model).
+    :class:`lidarreg.RegistrationOutput` (the model protocol, ``docs/models.md``).
+    ``model.register(source, target)`` registers one pair and returns its (4, 4).
+    ``model.loss(output, T_gt)`` is the multi-level loss of Sec. 3.8 (its learnable
+    weights k_t, k_r are parameters of the model).
     """
 
     def __init__(self, config: RegFormerConfig) -> None:
@@ -183,21 +162,17 @@ class RegFormer(nn.Module):
         q_gt, t_gt = se3_to_qt(T_gt.to(output.transform))
         return self.criterion(output.poses, q_gt, t_gt)
 
-    @torch.no_grad()
-    def register(self, source, target):
-        """Register one pair: (N, 3+) arrays or tensors -> the (4, 4) source->target pose.
+    def checkpoint_spec(self) -> ModelSpec:
+        """What a checkpoint stores: the recipe's name and the complete config as its keyword
+        arguments (so that the checkpoint does not depend on the recipe's defaults)."""
+        spec = model_spec(self)
+        if spec is not None:
+            name = spec.name
+        else:
+            from .checkpoint import recipe_of
 
-        Returns a float64 numpy array for numpy inputs, else a tensor on the source's device.
-        """
-        was_training = self.training
-        self.eval()
-        try:
-            out = self([source], [target]).transform[0]
-        finally:
-            self.train(was_training)
-        if isinstance(source, np.ndarray):
-            return out.double().cpu().numpy()
-        return out.to(source.device) if isinstance(source, Tensor) else out
+            name = recipe_of(self.config)
+        return ModelSpec(name, self.config.to_dict())
 
     def export(self, source, target):
         """``torch.export`` the network for inference on one image size.

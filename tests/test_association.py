@@ -1,11 +1,11 @@
-"""Tests for lidarreg.association: AllToAllGathering and BijectiveAssociation (Sec. 3.5)."""
+"""Tests for lidarreg.layers.bat: AllToAllGathering and BijectiveAssociation (Sec. 3.5)."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from lidarreg.association import AllToAllGathering, BATOutput, BijectiveAssociation, neighbor_mean_features
+from lidarreg.layers.bat import AllToAllGathering, BATOutput, BijectiveAssociation, neighbor_mean_features
 
 DT = torch.float64
 
@@ -305,8 +305,8 @@ def test_whole_stack_on_real_scans():
     from tests.conftest import kitti_scan
 
     import lidarreg
-    from lidarreg.embedding import KernelPatchEmbedding
-    from lidarreg.swin import PatchMerging, PointSwinStage
+    from lidarreg.layers.embedding import KernelPatchEmbedding
+    from lidarreg.layers.swin import PatchMerging, PointSwinStage
 
     proj = lidarreg.RangeProjection("hdl64")
     imgs = [proj(kitti_scan(f)) for f in (0, 1)]

@@ -15,7 +15,7 @@ from lidarreg.backbones import BACKBONES, DEFAULT_STRIDES, create_backbone, leve
 from lidarreg.backbones.point_transformer import PointTransformerLayer, image_neighbours
 from lidarreg.backbones.range_cnn import RangeCNNBackbone, RangeConv
 from lidarreg.backbones.set_abstraction import SetAbstraction, block_first_valid
-from lidarreg.masks import downsample_mask
+from lidarreg.layers.masks import downsample_mask
 
 NAMES = sorted(BACKBONES)
 ABLATIONS = ["point_transformer", "pointnet2", "range_cnn"]  # first-valid / any pyramid

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from lidarreg.baselines import (
+from lidarreg.evaluation.baselines import (
     BASELINES,
     MULTISCALE_STAGES,
     REFINE_STAGES,

@@ -310,11 +310,12 @@ class OffsetNetwork:
 
 @pytest.fixture
 def offset_network(monkeypatch, sim_seq) -> OffsetNetwork:
-    """``recipes.load_pretrained()`` returns an :class:`OffsetNetwork` of the simulated drive."""
-    import recipes
+    """The default pretrained weights (``lidarreg.models.load_pretrained()``) are an
+    :class:`OffsetNetwork` of the simulated drive."""
+    from lidarreg.models import registry
 
     net = OffsetNetwork(sim_seq)
-    monkeypatch.setattr(recipes, "load_pretrained", lambda *args, **kwargs: net)
+    monkeypatch.setattr(registry, "load_pretrained", lambda *args, **kwargs: net)
     return net
 
 
@@ -363,7 +364,7 @@ def test_refine_user_errors(monkeypatch, capsys, sim_seq, tmp_path):
 @pytest.mark.real_data
 def test_odometry_eval_real_trajectories(tmp_path):
     root = need(POSES)
-    from lidarreg.odometry import evaluate_trajectory_files
+    from lidarreg.evaluation.odometry import evaluate_trajectory_files
 
     plot = tmp_path / "t.png"
     d = invoke_json("odometry-eval", "--gt", root / "gt" / "09.txt", "--est", root / "estimates" / "a" / "09.txt",

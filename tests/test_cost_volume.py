@@ -1,4 +1,4 @@
-"""Tests for lidarreg.cost_volume (Table 11 (c), (d)) and AllToAllGathering's k option (Table 11 (b))."""
+"""Tests for lidarreg.layers.cost_volume (Table 11 (c), (d)) and AllToAllGathering's k option (Table 11 (b))."""
 
 from __future__ import annotations
 
@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from lidarreg.association import AllToAllGathering, BATOutput, BijectiveAssociation, neighbor_mean_features
-from lidarreg.cost_volume import ASSOCIATIONS, FlowEmbedding3DFlow, PWCLOCostVolume, create_association
+from lidarreg.layers.bat import AllToAllGathering, BATOutput, BijectiveAssociation, neighbor_mean_features
+from lidarreg.layers.association import ASSOCIATIONS, create_association
+from lidarreg.layers.cost_volume import FlowEmbedding3DFlow, PWCLOCostVolume
 
 DT = torch.float64
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

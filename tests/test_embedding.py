@@ -1,11 +1,11 @@
-"""Tests for lidarreg.embedding.KernelPatchEmbedding (Sec. 3.3)."""
+"""Tests for lidarreg.layers.embedding.KernelPatchEmbedding (Sec. 3.3)."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from lidarreg.embedding import KernelPatchEmbedding
+from lidarreg.layers.embedding import KernelPatchEmbedding
 
 DT = torch.float64
 

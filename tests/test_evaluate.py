@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lidarreg.baselines import (
+from lidarreg.evaluation.baselines import (
     KissICPRegistration,
     MultiScaleGICP,
     Refined,
@@ -19,7 +19,7 @@ from lidarreg.baselines import (
     make_refiner,
 )
 from lidarreg.datasets import KITTIOdometry
-from lidarreg.evaluate import (
+from lidarreg.evaluation.harness import (
     DataError,
     LearnedMethod,
     evaluate,

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from lidarreg.loss import RegistrationLoss, RegistrationLossOutput
+from lidarreg.layers.loss import RegistrationLoss, RegistrationLossOutput
 
 D = torch.float64
 
@@ -94,7 +94,8 @@ def test_alpha_weighting_and_defaults():
     t_gt = torch.randn(5, 3, generator=g)
     pred = [(torch.randn(5, 4, generator=g), torch.randn(5, 3, generator=g)) for _ in range(4)]
     out = RegistrationLoss()(pred, q_gt, t_gt)
-    expected = 1.6 * out.level[0] + 0.8 * out.level[1] + 0.4 * out.level[2] + 0.2 * out.level[3]
+    # RegFormer's get_loss: 1.6 * l3 + 0.8 * l2 + 0.4 * l1 + 0.2 * l0 (l3 the coarsest)
+    expected = 0.2 * out.level[0] + 0.4 * out.level[1] + 0.8 * out.level[2] + 1.6 * out.level[3]
     torch.testing.assert_close(out.total, expected)
     # per level, one pose at a time: the levels are independent and every level sees the same ground truth
     for lvl in range(4):

@@ -1,4 +1,4 @@
-"""Tests for lidarreg.masks: projection mask, window partition and window attention masks."""
+"""Tests for lidarreg.layers.masks: projection mask, window partition and window attention masks."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from einops import rearrange
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lidarreg.masks import (
+from lidarreg.layers.masks import (
     ProjectionMask,
     downsample_mask,
     mask_from_xyz,

@@ -120,7 +120,7 @@ def test_recall_curves():
 
 
 def test_recall_curve_plot_writes_a_png(tmp_path):
-    from lidarreg.plots import plot_recall_curves
+    from lidarreg.evaluation.plots import plot_recall_curves
 
     rng = np.random.default_rng(0)
     out = plot_recall_curves(

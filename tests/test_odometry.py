@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lidarreg.datasets import write_kitti_poses
-from lidarreg.odometry import (
+from lidarreg.evaluation.odometry import (
     KITTI_LENGTHS,
     PairwiseOdometry,
     absolute_trajectory_error,
@@ -231,7 +231,7 @@ def sim_sequence(tmp_path_factory) -> Path:
 
 
 def test_run_odometry_with_gicp_follows_the_simulated_drive(sim_sequence):
-    from lidarreg.baselines import make_baseline
+    from lidarreg.evaluation.baselines import make_baseline
     from lidarreg.datasets import KITTIOdometry
 
     ds = KITTIOdometry(sim_sequence)
@@ -273,7 +273,7 @@ def test_pairwise_odometry_chains_and_feeds_the_previous_motion():
 def test_kiss_icp_odometry_pipeline(sim_sequence):
     pytest.importorskip("kiss_icp", reason="kiss-icp (an optional extra) is not installed")
     from lidarreg.datasets import KITTIOdometry
-    from lidarreg.odometry import KissICPOdometry
+    from lidarreg.evaluation.odometry import KissICPOdometry
 
     ds = KITTIOdometry(sim_sequence)
     poses, _ = run_odometry(ds, KissICPOdometry(), total=len(ds))

@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from lidarreg.optimal_transport import FeatureOT, log_sinkhorn
+from lidarreg.layers.optimal_transport import FeatureOT, log_sinkhorn
 
 
 # --------------------------------------------------------------------------- #

@@ -1,4 +1,4 @@
-"""lidarreg.pose.PoseHead (RegFormer++ Eq. 13-15) against a naive per-point implementation."""
+"""lidarreg.layers.pose.PoseHead (RegFormer++ Eq. 13-15) against a naive per-point implementation."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from lidarreg.geometry import quat_identity
-from lidarreg.pose import PoseHead
+from lidarreg.layers.pose import PoseHead
 
 
 def make_inputs(B=3, N=20, cme=8, cf=5, dtype=torch.float32, seed=0):

@@ -1,4 +1,4 @@
-"""lidarreg.procrustes: the weighted Procrustes solve and the correspondence pose head."""
+"""lidarreg.layers.procrustes: the weighted Procrustes solve and the correspondence pose head."""
 
 from __future__ import annotations
 
@@ -156,7 +156,7 @@ def test_head_recovers_the_motion_and_ignores_invalid_points():
 
 
 def test_kabsch_recipes_build_and_register():
-    names = recipes.list_models("kabsch")
+    names = recipes.list_models("*_kabsch")
     assert {"regformer_pp_kitti_kabsch", "regformer_kitti_kabsch", "regformer_pp_nuscenes_kabsch"} <= set(names)
     tiny = dict(sensor=recipes.RegFormerConfig().sensor_model.__class__(
         height=16, width=256, fov_up=16.0, fov_down=-16.0, max_range=60.0, name="tiny"),

@@ -184,7 +184,7 @@ def test_checkpoint_mismatch_fails_clearly(tmp_path):
         recipes.load_model(tmp_path / "trunc.safetensors")
     with pytest.raises(FileNotFoundError):
         recipes.load_model(tmp_path / "none.safetensors")
-    assert json.loads(meta["config"])["feature_ot"] is False
+    assert meta["model"] == "regformer_kitti" and json.loads(meta["kwargs"])["feature_ot"] is False
 
 
 def test_attention_weights_per_pixel():

@@ -1,4 +1,4 @@
-"""Tests for lidarreg.refine: ICP refinement of ground-truth poses, with an on-disk cache."""
+"""Tests for lidarreg.evaluation.ground_truth: ICP refinement of ground-truth poses, with an on-disk cache."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-small_gicp = pytest.importorskip("small_gicp", reason="lidarreg.refine needs small_gicp")
+small_gicp = pytest.importorskip("small_gicp", reason="lidarreg.evaluation.ground_truth needs small_gicp")
 
-from lidarreg.refine import RefineResult, refine_ground_truth, registration_fitness  # noqa: E402
+from lidarreg.evaluation.ground_truth import RefineResult, refine_ground_truth, registration_fitness  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

@@ -1,4 +1,4 @@
-"""lidarreg.refinement: AttentiveCostVolume, SetUpConv, PWCPoseRefiner (RegFormer++ Sec. 3.7).
+"""lidarreg.layers.refinement: AttentiveCostVolume, SetUpConv, PWCPoseRefiner (RegFormer++ Sec. 3.7).
 
 The layers are compared with naive per-pixel implementations written here (brute-force
 window search, python loops), the warp / re-projection with a synthetic pair whose true
@@ -17,14 +17,10 @@ from torch import nn
 
 import lidarreg
 from lidarreg.geometry import quat_normalize, se3_from_qt, se3_inverse, transform_points
-from lidarreg.pose import PoseHead
-from lidarreg.refinement import (
-    AttentiveCostVolume,
-    PWCPoseRefiner,
-    PyramidLevel,
-    SetUpConv,
-    estimate_row_elevation,
-)
+from lidarreg.layers.pose import PoseHead
+from lidarreg.layers.cost_volume import AttentiveCostVolume
+from lidarreg.layers.pyramid import PyramidLevel
+from lidarreg.layers.refinement import PWCPoseRefiner, SetUpConv, estimate_row_elevation
 from lidarreg.sensors import Sensor
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

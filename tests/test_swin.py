@@ -1,4 +1,4 @@
-"""Tests for lidarreg.swin: WindowAttention, PointSwinBlock, PointSwinStage, PatchMerging."""
+"""Tests for lidarreg.layers.swin: WindowAttention, PointSwinBlock, PointSwinStage, PatchMerging."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 import torch
 from timm.layers import DropPath
 
-from lidarreg.swin import (
+from lidarreg.layers.swin import (
     PatchMerging,
     PointSwinBlock,
     PointSwinStage,
@@ -400,7 +400,7 @@ def test_stages_on_real_scan():
     from tests.conftest import kitti_scan
 
     import lidarreg
-    from lidarreg.embedding import KernelPatchEmbedding
+    from lidarreg.layers.embedding import KernelPatchEmbedding
 
     img = lidarreg.RangeProjection("hdl64")(kitti_scan(0))
     torch.manual_seed(0)

@@ -284,14 +284,14 @@ def test_checkpoint_writes_are_atomic(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------------- training
 def test_training_lowers_the_loss(tmp_path):
-    cfg = tiny(tmp_path / "run").override(data={"simulator": {"length": 4}, "augment": {"enabled": False}},
+    cfg = tiny(tmp_path / "run").override(data={"simulator": {"length": 4}, "augment": {"enabled": False, "swap": 0.0}},
                                           schedule={"steps": 30}, logging={"every": 5},
                                           checkpoint={"every": 1000})
     result = Trainer(cfg, progress=False).fit()
     recs = records(tmp_path / "run")
     assert [r["step"] for r in recs] == [5, 10, 15, 20, 25, 30] and result.finished
     first, last = recs[0], recs[-1]
-    # seeded: on this CPU 26.6 -> 16.7 (loss) and 10.9 -> 7.8 m (RTE)
+    # seeded: the loss falls by more than a fifth in 30 steps on the fixed pairs
     assert last["loss"] < 0.8 * first["loss"], (first["loss"], last["loss"])
     assert last["rte_m"] < first["rte_m"]
     assert last["k_t"] > first["k_t"]  # the learnable loss weights train too
@@ -733,19 +733,20 @@ def test_validation_scores_and_keeps_the_best(tmp_path):
     Trainer(cfg, progress=False).fit()
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     vals = [r for r in lines if "val" in r]
-    assert [r["step"] for r in vals] == [1, 2]
-    for key in ("rr", "rte_l3", "rre_l0", "constant_rte", "inject_rr", "rr_forward", "rr_reverse"):
+    assert [r["step"] for r in vals] == [0, 1, 2]  # the start of the learning curve, then every step
+    for key in ("rr", "rte_l3", "rre_l0", "constant_rte", "inject_rr", "rr_forward", "rr_reverse", "rte_mean_all_reverse",
+                "rre_mean_all_forward"):
         assert key in vals[0]["val"]
-    from lidarreg.plots import plot_learning_curves
+    from lidarreg.evaluation.plots import plot_learning_curves
     from lidarreg.train.validation import read_validation
 
     recs = read_validation(tmp_path / "run")
-    assert [r["step"] for r in recs] == [1, 2] and recs[0]["rr"] == vals[0]["val"]["rr"]
+    assert [r["step"] for r in recs] == [0, 1, 2] and recs[0]["rr"] == vals[0]["val"]["rr"]
     png = plot_learning_curves({"tiny": recs}, tmp_path / "curve.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
     with pytest.raises(ValueError, match="at least one run"):
         plot_learning_curves({"empty": []}, tmp_path / "none.png")
     best = json.loads((tmp_path / "run" / "best.json").read_text())
-    assert best["step"] in (1, 2) and recipes.load_model(tmp_path / "run" / "best.safetensors") is not None
+    assert best["step"] in (0, 1, 2) and recipes.load_model(tmp_path / "run" / "best.safetensors") is not None
     with pytest.raises(ConfigError, match="must not contain the training seed"):
         TrainConfig.from_dict({"validation": {"every": 5, "seeds": [0, 1]}})

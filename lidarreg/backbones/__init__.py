@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-from .base import DEFAULT_STRIDES, Backbone, level_row_elevation
+from .base import DEFAULT_STRIDES, Backbone, check_backbone_inputs, level_row_elevation
 from .point_swin import PointSwinBackbone
 from .point_transformer import PointTransformerBackbone
 from .range_cnn import RangeCNNBackbone
@@ -22,6 +22,7 @@ __all__ = [
     "PointTransformerBackbone",
     "RangeCNNBackbone",
     "SetAbstractionBackbone",
+    "check_backbone_inputs",
     "create_backbone",
     "level_row_elevation",
 ]

@@ -20,9 +20,10 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
-from ..refinement import PyramidLevel
+from ..layers.checks import check_mask, check_tensor
+from ..layers.pyramid import PyramidLevel
 
-__all__ = ["Backbone", "DEFAULT_STRIDES", "level_row_elevation"]
+__all__ = ["Backbone", "DEFAULT_STRIDES", "check_backbone_inputs", "level_row_elevation"]
 
 #: cumulative strides of levels 0..3 for the RegFormer++ pyramid
 DEFAULT_STRIDES: tuple[tuple[int, int], ...] = ((4, 8), (8, 16), (16, 32), (16, 64))
@@ -49,6 +50,25 @@ def level_row_elevation(row_elevation: Tensor | None, stride_h: int, height: int
     if out.shape[1] < height:  # padded levels: repeat the last row
         out = torch.cat([out, out[:, -1:].expand(-1, height - out.shape[1])], 1)
     return out
+
+
+def check_backbone_inputs(xyz: object, mask: object, row_elevation: object) -> None:
+    """Validate the :class:`Backbone` forward arguments: ``xyz`` (B, H, W, 3) floating, ``mask``
+    (B, H, W) bool on the same device, ``row_elevation`` (B, H) or None."""
+    check_tensor(xyz, "xyz", "(B, H, W, 3)", ndim=4, last=3, floating=True)
+    check_mask(mask, "mask")
+    if tuple(mask.shape) != tuple(xyz.shape[:3]):
+        raise ValueError(f"mask must have shape (B, H, W) = {tuple(xyz.shape[:3])} to match xyz, "
+                         f"got {tuple(mask.shape)}")
+    if mask.device != xyz.device:
+        raise ValueError(f"mask is on {mask.device} but xyz is on {xyz.device}")
+    if row_elevation is not None:
+        if not isinstance(row_elevation, Tensor):
+            raise TypeError("row_elevation must be a torch.Tensor of shape (B, H) or None, "
+                            f"got {type(row_elevation).__name__}")
+        if tuple(row_elevation.shape) != tuple(xyz.shape[:2]):
+            raise ValueError(f"row_elevation must have shape (B, H) = {tuple(xyz.shape[:2])}, "
+                             f"got {tuple(row_elevation.shape)}")
 
 
 class Backbone(nn.Module):

@@ -9,9 +9,9 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
-from ..embedding import KernelPatchEmbedding
-from ..refinement import PyramidLevel
-from ..swin import PatchMerging, PointSwinStage
+from ..layers.embedding import KernelPatchEmbedding
+from ..layers.pyramid import PyramidLevel
+from ..layers.swin import PatchMerging, PointSwinStage
 from .base import Backbone
 from .set_abstraction import block_first_valid
 

@@ -31,21 +31,14 @@ from torch import Tensor, nn
 
 from lidarreg_ops import gather_points, window_select_k
 
-from ..masks import _pair
-from ..refinement import PyramidLevel
-from .base import Backbone
-from .set_abstraction import (
-    LEVEL_STRIDES,
-    SetAbstraction,
-    _check_inputs,
-    _check_per_level,
-    _zero_invalid,
-    cumulative_strides,
-)
+from ..layers.checks import Size2, check_per_level, to_pair
+from ..layers.helpers import zero_invalid
+from ..layers.pyramid import PyramidLevel
+from .base import Backbone, check_backbone_inputs
+from .set_abstraction import LEVEL_STRIDES, SetAbstraction, cumulative_strides
 
 __all__ = ["PointTransformerBackbone", "PointTransformerBlock", "PointTransformerLayer", "image_neighbours"]
 
-Size2 = int | tuple[int, int]
 
 
 def image_neighbours(xyz: Tensor, mask: Tensor, kernel: Size2, k: int, max_dist: float | None = None,
@@ -65,11 +58,11 @@ def image_neighbours(xyz: Tensor, mask: Tensor, kernel: Size2, k: int, max_dist:
         pixels. A valid pixel is its own nearest neighbour (distance 0).
     """
     B, h, w = mask.shape
-    ref = _zero_invalid(xyz, mask).contiguous()
+    ref = zero_invalid(xyz, mask).contiguous()
     rows = torch.arange(h, device=xyz.device).view(h, 1).expand(h, w)
     cols = torch.arange(w, device=xyz.device).view(1, w).expand(h, w)
     centers = torch.stack([rows, cols], dim=-1).unsqueeze(0).expand(B, h, w, 2).contiguous()
-    idx, _ = window_select_k(ref, centers, ref, kernel=_pair(kernel, "kernel"), k=k, max_dist=max_dist,
+    idx, _ = window_select_k(ref, centers, ref, kernel=to_pair(kernel, "kernel"), k=k, max_dist=max_dist,
                              wrap=wrap_columns, backend=backend)
     return idx.masked_fill(~mask.unsqueeze(-1), -1)
 
@@ -119,7 +112,7 @@ class PointTransformerLayer(nn.Module):
             raise ValueError(f"share_channels must be a positive divisor of dim={dim}, got {share_channels!r}")
         if not isinstance(k, int) or isinstance(k, bool) or k < 1:
             raise ValueError(f"k must be a positive int, got {k!r}")
-        self.kernel = _pair(kernel, "kernel")
+        self.kernel = to_pair(kernel, "kernel")
         if self.kernel[0] % 2 == 0 or self.kernel[1] % 2 == 0:
             raise ValueError(f"kernel sizes must be odd (the window is centred), got {self.kernel}")
         self.dim = dim
@@ -152,8 +145,8 @@ class PointTransformerLayer(nn.Module):
         if idx is None:
             idx = self.neighbours(xyz, mask)
         nb = idx >= 0  # (B, h, w, K)
-        p = _zero_invalid(xyz, mask)
-        x = _zero_invalid(x, mask)
+        p = zero_invalid(xyz, mask)
+        x = zero_invalid(x, mask)
         q = self.phi(x)
         flat = lambda t: rearrange(t, "b h w c -> b (h w) c")  # noqa: E731
         key = gather_points(flat(self.psi(x)), idx)  # (B, h, w, K, C)
@@ -165,7 +158,7 @@ class PointTransformerLayer(nn.Module):
         attn = torch.softmax(logits, dim=-2) * nb.unsqueeze(-1).to(logits.dtype)
         v = rearrange(val + delta, "... k (s c) -> ... k s c", s=self.share_channels)
         out = (v * attn.unsqueeze(-2)).sum(dim=-3)  # (B, h, w, s, C / s)
-        return _zero_invalid(rearrange(out, "... s c -> ... (s c)"), mask)
+        return zero_invalid(rearrange(out, "... s c -> ... (s c)"), mask)
 
 
 class PointTransformerBlock(nn.Module):
@@ -208,11 +201,11 @@ class PointTransformerBlock(nn.Module):
         self.act = nn.ReLU()
 
     def forward(self, x: Tensor, xyz: Tensor, mask: Tensor, idx: Tensor | None = None) -> Tensor:
-        x = _zero_invalid(x, mask)
+        x = zero_invalid(x, mask)
         y = self.act(self.norm1(self.linear1(x)))
         y = self.act(self.norm2(self.attn(y, xyz, mask, idx)))
         y = self.norm3(self.linear3(y))
-        return _zero_invalid(self.act(x + y), mask)
+        return zero_invalid(self.act(x + y), mask)
 
 
 class PointTransformerBackbone(Backbone):
@@ -247,7 +240,7 @@ class PointTransformerBackbone(Backbone):
         backend: ``lidarreg_ops`` backend.
 
     Forward: ``xyz (B, H, W, 3)``, ``mask (B, H, W)`` bool, ``row_elevation (B, H) | None``
-    -> four :class:`~lidarreg.refinement.PyramidLevel`, finest first.
+    -> four :class:`~lidarreg.layers.pyramid.PyramidLevel`, finest first.
     """
 
     def __init__(
@@ -273,16 +266,16 @@ class PointTransformerBackbone(Backbone):
         n = len(self.channels)
         if n < 1 or any(c < 1 for c in self.channels):
             raise ValueError(f"channels must be positive widths, got {channels!r}")
-        depths = [int(d) for d in _check_per_level("depths", depths, n)]
+        depths = [int(d) for d in check_per_level("depths", depths, n)]
         if any(d < 0 for d in depths):
             raise ValueError(f"depths must be non-negative, got {depths}")
-        self.strides = cumulative_strides(_check_per_level("level_strides", level_strides, n))
-        down_kernels = _check_per_level("down_kernels", down_kernels, n)
-        down_k = _check_per_level("down_k", down_k, n)
-        down_radii = _check_per_level("down_radii", down_radii, n)
-        down_hidden = _check_per_level("down_hidden", down_hidden, n)
-        attn_kernels = _check_per_level("attn_kernels", attn_kernels, n)
-        attn_k = _check_per_level("attn_k", attn_k, n)
+        self.strides = cumulative_strides(check_per_level("level_strides", level_strides, n))
+        down_kernels = check_per_level("down_kernels", down_kernels, n)
+        down_k = check_per_level("down_k", down_k, n)
+        down_radii = check_per_level("down_radii", down_radii, n)
+        down_hidden = check_per_level("down_hidden", down_hidden, n)
+        attn_kernels = check_per_level("attn_kernels", attn_kernels, n)
+        attn_k = check_per_level("attn_k", attn_k, n)
         self.downs = nn.ModuleList()
         self.stages = nn.ModuleList()
         c_in = 0
@@ -299,7 +292,7 @@ class PointTransformerBackbone(Backbone):
 
     def forward(self, xyz: Tensor, mask: Tensor, row_elevation: Tensor | None = None) -> list[PyramidLevel]:
         """``xyz (B,H,W,3)``, ``mask (B,H,W)`` -> four :class:`PyramidLevel`, finest first."""
-        _check_inputs(xyz, mask, row_elevation)
+        check_backbone_inputs(xyz, mask, row_elevation)
         feat, pts, valid = None, xyz, mask
         xyzs, feats, masks = [], [], []
         for down, blocks in zip(self.downs, self.stages):

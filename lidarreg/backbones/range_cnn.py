@@ -26,14 +26,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..masks import _pair, downsample_mask
-from ..refinement import PyramidLevel
-from .base import Backbone
-from .set_abstraction import _check_inputs, _check_per_level, _zero_invalid, block_first_valid, cumulative_strides
+from ..layers.checks import Size2, check_per_level, to_pair
+from ..layers.helpers import zero_invalid
+from ..layers.masks import downsample_mask
+from ..layers.pyramid import PyramidLevel
+from .base import Backbone, check_backbone_inputs
+from .set_abstraction import block_first_valid, cumulative_strides
 
 __all__ = ["RangeCNNBackbone", "RangeConv", "RangeResidualBlock"]
 
-Size2 = int | tuple[int, int]
 
 
 class RangeConv(nn.Module):
@@ -41,7 +42,7 @@ class RangeConv(nn.Module):
 
     ``y[i, j] = conv(x)`` over rows ``[sh i - hh, sh (i+1) + hh)`` and columns
     ``[sw j - hw, sw (j+1) + hw)`` (kernel ``(sh + 2 hh, sw + 2 hw)``), then zeroed where the
-    output mask (``any`` over the block, :func:`~lidarreg.masks.downsample_mask`) is False.
+    output mask (``any`` over the block, :func:`~lidarreg.layers.masks.downsample_mask`) is False.
 
     Padding: ``H`` / ``W`` not multiples of the stride are first padded at the bottom /
     right with invalid (zero) pixels to ``ceil(H / sh) * sh`` x ``ceil(W / sw) * sw`` (the
@@ -65,8 +66,8 @@ class RangeConv(nn.Module):
     def __init__(self, in_channels: int, out_channels: int, stride: Size2 = 1, halo: Size2 = 1,
                  bias: bool = True, wrap_columns: bool = True) -> None:
         super().__init__()
-        self.stride = _pair(stride, "stride")
-        self.halo = _pair(halo, "halo", allow_zero=True)
+        self.stride = to_pair(stride, "stride")
+        self.halo = to_pair(halo, "halo", allow_zero=True)
         self.wrap_columns = bool(wrap_columns)
         kernel = (self.stride[0] + 2 * self.halo[0], self.stride[1] + 2 * self.halo[1])
         self.conv = nn.Conv2d(in_channels, out_channels, kernel, stride=self.stride, padding=0, bias=bias)
@@ -79,7 +80,7 @@ class RangeConv(nn.Module):
         hh, hw = self.halo
         H, W = mask.shape[1:]
         pad_h, pad_w = (-H) % sh, (-W) % sw
-        x = _zero_invalid(x, mask)
+        x = zero_invalid(x, mask)
         out_mask = downsample_mask(mask, self.stride, "any")
         x = x.permute(0, 3, 1, 2)  # (B, C, H, W)
         if pad_h or pad_w:
@@ -92,7 +93,7 @@ class RangeConv(nn.Module):
         if hh:
             x = F.pad(x, (0, 0, hh, hh))
         y = self.conv(x).permute(0, 2, 3, 1)
-        return _zero_invalid(y, out_mask), out_mask
+        return zero_invalid(y, out_mask), out_mask
 
 
 class _ConvNormAct(nn.Module):
@@ -107,7 +108,7 @@ class _ConvNormAct(nn.Module):
 
     def forward(self, x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         y, m = self.conv(x, mask)
-        return _zero_invalid(self.act(self.norm(y)), m), m
+        return zero_invalid(self.act(self.norm(y)), m), m
 
 
 class RangeResidualBlock(nn.Module):
@@ -134,7 +135,7 @@ class RangeResidualBlock(nn.Module):
     def forward(self, x: Tensor, mask: Tensor) -> Tensor:
         y, _ = self.conv1(x, mask)
         y, _ = self.conv2(y, mask)
-        return _zero_invalid(self.act(_zero_invalid(x, mask) + y), mask)
+        return zero_invalid(self.act(zero_invalid(x, mask) + y), mask)
 
 
 class RangeCNNBackbone(Backbone):
@@ -152,7 +153,7 @@ class RangeCNNBackbone(Backbone):
     Level masks are ``any`` over each stride block of the input mask (what the
     convolutions produce); level points are the first valid pixel of each block, applied
     level by level (:func:`~lidarreg.backbones.set_abstraction.block_first_valid`, the
-    :class:`~lidarreg.swin.PatchMerging` rule). Sizes that are not multiples of the
+    :class:`~lidarreg.layers.swin.PatchMerging` rule). Sizes that are not multiples of the
     strides are padded per layer (see :class:`RangeConv`): level ``l`` is
     ``ceil(H / strides[l][0]) x ceil(W / strides[l][1])``.
 
@@ -172,7 +173,7 @@ class RangeCNNBackbone(Backbone):
         wrap_columns: circular padding along the columns (the azimuth wraps).
 
     Forward: ``xyz (B, H, W, 3)``, ``mask (B, H, W)`` bool, ``row_elevation (B, H) | None``
-    -> four :class:`~lidarreg.refinement.PyramidLevel`, finest first.
+    -> four :class:`~lidarreg.layers.pyramid.PyramidLevel`, finest first.
     """
 
     def __init__(
@@ -194,20 +195,20 @@ class RangeCNNBackbone(Backbone):
         n = len(self.channels)
         if n < 1 or any(c < 1 for c in self.channels):
             raise ValueError(f"channels must be positive widths, got {channels!r}")
-        stem_strides = [_pair(s, f"stem_strides[{i}]") for i, s in enumerate(stem_strides)]
+        stem_strides = [to_pair(s, f"stem_strides[{i}]") for i, s in enumerate(stem_strides)]
         if not stem_strides:
             raise ValueError("stem_strides must hold at least one stride")
         stem_hidden = [int(c) for c in stem_hidden]
         if len(stem_hidden) != len(stem_strides) - 1:
             raise ValueError(f"stem_hidden must have len(stem_strides) - 1 = {len(stem_strides) - 1} widths, "
                              f"got {len(stem_hidden)}")
-        level_strides = _check_per_level("level_strides", level_strides, n - 1)
-        depths = [int(d) for d in _check_per_level("depths", depths, n)]
+        level_strides = check_per_level("level_strides", level_strides, n - 1)
+        depths = [int(d) for d in check_per_level("depths", depths, n)]
         if any(d < 0 for d in depths):
             raise ValueError(f"depths must be non-negative, got {depths}")
         stem_stride = (math.prod(s[0] for s in stem_strides), math.prod(s[1] for s in stem_strides))
         self.strides = cumulative_strides([stem_stride, *level_strides])
-        self.level_strides = (stem_stride, *(_pair(s, "level_strides") for s in level_strides))
+        self.level_strides = (stem_stride, *(to_pair(s, "level_strides") for s in level_strides))
         self.use_range = bool(use_range)
         self.mask_channel = bool(mask_channel)
         self.in_channels = 3 + self.use_range + self.mask_channel
@@ -231,7 +232,7 @@ class RangeCNNBackbone(Backbone):
 
     def input_image(self, xyz: Tensor, mask: Tensor) -> Tensor:
         """``(B, H, W, in_channels)``: x, y, z [, range] [, mask], zero at invalid pixels."""
-        p = _zero_invalid(xyz, mask)
+        p = zero_invalid(xyz, mask)
         parts = [p]
         if self.use_range:
             parts.append(torch.linalg.vector_norm(p, dim=-1, keepdim=True))
@@ -241,11 +242,11 @@ class RangeCNNBackbone(Backbone):
 
     def forward(self, xyz: Tensor, mask: Tensor, row_elevation: Tensor | None = None) -> list[PyramidLevel]:
         """``xyz (B,H,W,3)``, ``mask (B,H,W)`` -> four :class:`PyramidLevel`, finest first."""
-        _check_inputs(xyz, mask, row_elevation)
+        check_backbone_inputs(xyz, mask, row_elevation)
         x, m = self.input_image(xyz, mask), mask
         for layer in self.stem:
             x, m = layer(x, m)
-        pts, valid = _zero_invalid(xyz, mask), mask
+        pts, valid = zero_invalid(xyz, mask), mask
         xyzs, feats, masks = [], [], []
         for i, blocks in enumerate(self.blocks):
             if i > 0:

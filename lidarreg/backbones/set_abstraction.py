@@ -5,7 +5,7 @@ The Table 10 (c) ablation replaces the Point Swin Transformer by PointNet++ (Qi 
 
 1. sampling: the level's points are the first valid pixel (row-major) of each
    ``sh x sw`` block of the finer level (:func:`block_first_valid`, the rule of
-   :class:`~lidarreg.swin.PatchMerging`): a structured stand-in for farthest point
+   :class:`~lidarreg.layers.swin.PatchMerging`): a structured stand-in for farthest point
    sampling that keeps the pyramid an image (``ceil(H / sh) x ceil(W / sw)``);
 2. grouping: the ``k`` nearest valid points within ``max_dist`` of each centre, searched
    in the ``kh x kw`` window of the finer level's xyz image around the centre's pixel
@@ -29,13 +29,13 @@ from torch import Tensor, nn
 
 from lidarreg_ops import gather_points, window_select_k
 
-from ..masks import _check_mask, _pair
-from ..refinement import PyramidLevel
-from .base import Backbone
+from ..layers.checks import Size2, check_per_level, to_pair
+from ..layers.helpers import zero_invalid
+from ..layers.pyramid import PyramidLevel
+from .base import Backbone, check_backbone_inputs
 
 __all__ = ["SetAbstraction", "SetAbstractionBackbone", "block_first_valid", "cumulative_strides"]
 
-Size2 = int | tuple[int, int]
 
 #: per-level strides of the RegFormer++ pyramid (their running product is DEFAULT_STRIDES)
 LEVEL_STRIDES: tuple[tuple[int, int], ...] = ((4, 8), (2, 2), (2, 2), (1, 2))
@@ -44,45 +44,11 @@ LEVEL_STRIDES: tuple[tuple[int, int], ...] = ((4, 8), (2, 2), (2, 2), (1, 2))
 # --------------------------------------------------------------------------- #
 # shared helpers of the alternative backbones
 # --------------------------------------------------------------------------- #
-def _zero_invalid(x: Tensor, mask: Tensor) -> Tensor:
-    return torch.where(mask.unsqueeze(-1), x, torch.zeros((), dtype=x.dtype, device=x.device))
-
-
-def _check_inputs(xyz: object, mask: object, row_elevation: object) -> None:
-    """Validate the :class:`~lidarreg.backbones.Backbone` forward arguments."""
-    if not isinstance(xyz, Tensor):
-        raise TypeError(f"xyz must be a torch.Tensor of shape (B, H, W, 3), got {type(xyz).__name__}")
-    if xyz.ndim != 4 or xyz.shape[-1] != 3:
-        raise ValueError(f"xyz must have shape (B, H, W, 3), got shape {tuple(xyz.shape)}")
-    if not xyz.is_floating_point():
-        raise TypeError(f"xyz must be a floating tensor of shape (B, H, W, 3), got dtype {xyz.dtype}")
-    _check_mask(mask, "mask")
-    if tuple(mask.shape) != tuple(xyz.shape[:3]):
-        raise ValueError(f"mask must have shape (B, H, W) = {tuple(xyz.shape[:3])} to match xyz, "
-                         f"got {tuple(mask.shape)}")
-    if mask.device != xyz.device:
-        raise ValueError(f"mask is on {mask.device} but xyz is on {xyz.device}")
-    if row_elevation is not None:
-        if not isinstance(row_elevation, Tensor):
-            raise TypeError("row_elevation must be a torch.Tensor of shape (B, H) or None, "
-                            f"got {type(row_elevation).__name__}")
-        if tuple(row_elevation.shape) != tuple(xyz.shape[:2]):
-            raise ValueError(f"row_elevation must have shape (B, H) = {tuple(xyz.shape[:2])}, "
-                             f"got {tuple(row_elevation.shape)}")
-
-
-def _check_per_level(name: str, value: Sequence, n: int) -> list:
-    value = list(value)
-    if len(value) != n:
-        raise ValueError(f"{name} must have one entry per level ({n}), got {len(value)}")
-    return value
-
-
 def cumulative_strides(level_strides: Sequence[Size2]) -> tuple[tuple[int, int], ...]:
     """Running products of per-level strides: ``((4, 8), (2, 2), ...) -> ((4, 8), (8, 16), ...)``."""
     out, sh, sw = [], 1, 1
     for i, s in enumerate(level_strides):
-        a, b = _pair(s, f"level_strides[{i}]")
+        a, b = to_pair(s, f"level_strides[{i}]")
         sh, sw = sh * a, sw * b
         out.append((sh, sw))
     return tuple(out)
@@ -91,7 +57,7 @@ def cumulative_strides(level_strides: Sequence[Size2]) -> tuple[tuple[int, int],
 def block_first_valid(xyz: Tensor, mask: Tensor, stride: Size2) -> tuple[Tensor, Tensor, Tensor]:
     """Downsample a point image: the first valid pixel of each stride block.
 
-    The rule of :class:`~lidarreg.swin.PatchMerging`: a block is valid if **any** of its
+    The rule of :class:`~lidarreg.layers.swin.PatchMerging`: a block is valid if **any** of its
     pixels is, and its point is the block's first valid pixel in row-major order (a real
     point, so the coarse level is a subset of the fine one). ``H`` / ``W`` that are not
     multiples of the stride give partial last blocks (the pixels that exist), as
@@ -108,7 +74,7 @@ def block_first_valid(xyz: Tensor, mask: Tensor, stride: Size2) -> tuple[Tensor,
         of the chosen pixel in the input image (the block's top-left where invalid), with
         ``h = ceil(H / sh)``, ``w = ceil(W / sw)``.
     """
-    sh, sw = _pair(stride, "stride")
+    sh, sw = to_pair(stride, "stride")
     B, H, W = mask.shape
     pad_h, pad_w = (-H) % sh, (-W) % sw
     m = F.pad(mask, (0, pad_w, 0, pad_h), value=False) if pad_h or pad_w else mask
@@ -120,7 +86,7 @@ def block_first_valid(xyz: Tensor, mask: Tensor, stride: Size2) -> tuple[Tensor,
     cols = torch.arange(w, device=mask.device).view(1, 1, w) * sw + first % sw
     flat = (rows * W + cols).reshape(B, h * w, 1)  # a valid block's pixel exists; top-left otherwise
     pts = torch.gather(xyz.reshape(B, H * W, 3), 1, flat.expand(B, h * w, 3)).reshape(B, h, w, 3)
-    return _zero_invalid(pts, valid), valid, torch.stack([rows, cols], dim=-1)
+    return zero_invalid(pts, valid), valid, torch.stack([rows, cols], dim=-1)
 
 
 def _shared_mlp(c_in: int, widths: Sequence[int], norm_layer: Callable[[int], nn.Module] | None,
@@ -194,8 +160,8 @@ class SetAbstraction(nn.Module):
         widths = tuple(int(c) for c in mlp)
         if not widths or any(c < 1 for c in widths):
             raise ValueError(f"mlp must be a non-empty sequence of positive widths, got {mlp!r}")
-        self.stride = _pair(stride, "stride")
-        self.kernel = _pair(kernel, "kernel")
+        self.stride = to_pair(stride, "stride")
+        self.kernel = to_pair(kernel, "kernel")
         if self.kernel[0] % 2 == 0 or self.kernel[1] % 2 == 0:
             raise ValueError(f"kernel sizes must be odd (the window is centred), got {self.kernel}")
         if not isinstance(k, int) or isinstance(k, bool) or k < 1:
@@ -222,7 +188,7 @@ class SetAbstraction(nn.Module):
         if feat is not None and tuple(feat.shape) != (B, H, W, self.in_channels):
             raise ValueError(f"feat must have shape (B, H, W, C_in) = {(B, H, W, self.in_channels)}, "
                              f"got {tuple(feat.shape)}")
-        ref = _zero_invalid(xyz, mask).contiguous()  # invalid pixels: exactly 0 = never candidates
+        ref = zero_invalid(xyz, mask).contiguous()  # invalid pixels: exactly 0 = never candidates
         center_xyz, center_mask, pixel = block_first_valid(ref, mask, self.stride)
         idx, _ = window_select_k(ref, pixel.contiguous(), center_xyz.contiguous(),
                                  kernel=self.kernel, k=self.k, max_dist=self.max_dist,
@@ -233,12 +199,12 @@ class SetAbstraction(nn.Module):
         if self.normalize_xyz and self.max_dist is not None:
             rel = rel / self.max_dist
         if feat is not None:
-            f = rearrange(_zero_invalid(feat, mask), "b h w c -> b (h w) c")
+            f = rearrange(zero_invalid(feat, mask), "b h w c -> b (h w) c")
             rel = torch.cat([rel, gather_points(f, idx).to(rel.dtype)], dim=-1)
         g = self.mlp(rel).masked_fill(~nb_valid.unsqueeze(-1), float("-inf"))  # (B, h, w, k, C)
         out = g.amax(dim=-2)
         has_nb = nb_valid.any(dim=-1)
-        return _zero_invalid(out, has_nb), center_xyz, center_mask
+        return zero_invalid(out, has_nb), center_xyz, center_mask
 
 
 # --------------------------------------------------------------------------- #
@@ -274,7 +240,7 @@ class SetAbstractionBackbone(Backbone):
         backend: ``lidarreg_ops`` backend.
 
     Forward: ``xyz (B, H, W, 3)``, ``mask (B, H, W)`` bool, ``row_elevation (B, H) | None``
-    -> four :class:`~lidarreg.refinement.PyramidLevel`, level ``l`` of shape
+    -> four :class:`~lidarreg.layers.pyramid.PyramidLevel`, level ``l`` of shape
     ``ceil(H / strides[l][0]) x ceil(W / strides[l][1])`` with ``channels[l]`` features.
     """
 
@@ -297,11 +263,11 @@ class SetAbstractionBackbone(Backbone):
         n = len(self.channels)
         if n < 1 or any(c < 1 for c in self.channels):
             raise ValueError(f"channels must be positive widths, got {channels!r}")
-        self.strides = cumulative_strides(_check_per_level("level_strides", level_strides, n))
-        hidden = _check_per_level("mlp_hidden", mlp_hidden, n)
-        kernels = _check_per_level("kernels", kernels, n)
-        ks = _check_per_level("k", k, n)
-        radii = _check_per_level("radii", radii, n)
+        self.strides = cumulative_strides(check_per_level("level_strides", level_strides, n))
+        hidden = check_per_level("mlp_hidden", mlp_hidden, n)
+        kernels = check_per_level("kernels", kernels, n)
+        ks = check_per_level("k", k, n)
+        radii = check_per_level("radii", radii, n)
         self.sa_layers = nn.ModuleList()
         c_in = 0
         for i in range(n):
@@ -313,7 +279,7 @@ class SetAbstractionBackbone(Backbone):
 
     def forward(self, xyz: Tensor, mask: Tensor, row_elevation: Tensor | None = None) -> list[PyramidLevel]:
         """``xyz (B,H,W,3)``, ``mask (B,H,W)`` -> four :class:`PyramidLevel`, finest first."""
-        _check_inputs(xyz, mask, row_elevation)
+        check_backbone_inputs(xyz, mask, row_elevation)
         feat, pts, valid = None, xyz, mask
         xyzs, feats, masks = [], [], []
         for sa in self.sa_layers:

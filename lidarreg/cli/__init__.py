@@ -7,6 +7,8 @@ naming the problem (no traceback).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from . import bench, demo, evaluate, info, odometry, register, simulate, train  # noqa: F401  (register the commands)
 from ._app import UserError, app, run, user_errors
 
@@ -18,6 +20,20 @@ def _root() -> None:
     """LiDAR point-cloud registration with RegFormer / RegFormer++ layers."""
 
 
-def main() -> None:
-    """Entry point of the ``lidarreg`` console script."""
-    run()
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``lidarreg`` console script.
+
+    With ``argv`` (e.g. ``["train", "tiny.yaml", "--max-steps", "2"]``) the command runs in this
+    process and its exit status is returned instead of exiting (0: success, 2: a user error,
+    reported on stderr): for scripts and notebooks, where the networks registered in the
+    session are known to the command.
+    """
+    if argv is None:
+        run()
+        return 0
+    try:
+        run(argv)
+    except SystemExit as exc:
+        code = exc.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
+    return 0

@@ -10,7 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import sys
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import typer
 
@@ -51,10 +51,11 @@ def echo_json(data: object) -> None:
     typer.echo(json.dumps(data, indent=2, default=float))
 
 
-def run() -> None:
-    """Run the app with the error policy."""
+def run(argv: Sequence[str] | None = None) -> None:
+    """Run the app with the error policy (``argv``: the arguments, default ``sys.argv[1:]``);
+    exits with the command's status."""
     try:
-        app()
+        app(args=None if argv is None else [str(a) for a in argv])
     except UserError as exc:
         typer.echo(f"error: {exc}", err=True)
         sys.exit(2)

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import statistics
 import time
-from typing import Optional
+from typing import List, Optional
 
-import numpy as np
 import typer
 
 from ._app import app, echo_json
-from .register import METHOD_HELP, read_scan, resolve_method
+from .register import CHECKPOINT_HELP, METHOD_HELP, import_option, read_scan, resolve_method
 
 
 def _median_ms(fn, repeat: int) -> float:
@@ -28,7 +27,8 @@ def bench(
     source: Optional[str] = typer.Argument(None, help="source scan (default: a simulated HDL-64 pair)"),
     target: Optional[str] = typer.Argument(None, help="target scan"),
     method: Optional[str] = typer.Option(None, "--method", help=METHOD_HELP),
-    checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="a recipes checkpoint"),
+    checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=CHECKPOINT_HELP),
+    imports: List[str] = import_option(),
     repeat: int = typer.Option(7, "--repeat", min=1, help="timed runs (the median is reported)"),
     threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch and GICP threads"),
     as_json: bool = typer.Option(False, "--json", help="print machine-readable JSON"),
@@ -38,24 +38,28 @@ def bench(
     Without files, a simulated HDL-64 pair 10 frames apart is used. The full benchmarks
     (kernels vs references, scaling, peak memory) are the scripts in benchmarks/.
 
-    Example: lidarreg bench ../shared/data/kitti_hdl64_6frames/000000.bin ../shared/data/kitti_hdl64_6frames/000005.bin
+    Examples:
+
+      lidarreg bench 000000.bin 000005.bin
+
+      lidarreg bench --checkpoint runs/my_net/model.safetensors --import my_nets
     """
     import torch
 
-    from ..baselines import make_baseline
+    from ..evaluation.baselines import make_baseline
 
     if threads:
         torch.set_num_threads(threads)
     if (source is None) != (target is None):
         raise typer.BadParameter("give both SOURCE and TARGET, or neither")
     if source is None:
-        from ..sim import Simulator
+        from ..data.sim import Simulator
 
         scans = Simulator("hdl64", seed=1000).sequence(11)
         src, tgt, label = scans[0][0], scans[10][0], "simulated HDL-64 pair, 10 frames apart"
     else:
         src, tgt, label = read_scan(source, "SOURCE"), read_scan(target, "TARGET"), f"{source} -> {target}"
-    learned = resolve_method(method, checkpoint=checkpoint)
+    learned = resolve_method(method, checkpoint=checkpoint, imports=imports)
     gicp = make_baseline("gicp", num_threads=threads or torch.get_num_threads())
     ms = _median_ms(lambda: learned(src, tgt), repeat)
     ms_gicp = _median_ms(lambda: gicp(src, tgt), repeat)

@@ -14,17 +14,19 @@ import os
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
-import numpy as np
 import typer
 
 from ._app import UserError, app, echo_json, user_errors
 
+if TYPE_CHECKING:
+    import numpy as np
+
 #: the row of the network alone, and of its estimate polished by GICP
 NETWORK = "RegFormer++ (bundled)"
 POLISHED = f"{NETWORK} + GICP"
-#: the classical rows: (label, name of :func:`lidarreg.baselines.make_baseline`), strongest first
+#: the classical rows: (label, name of :func:`lidarreg.evaluation.baselines.make_baseline`), strongest first
 CLASSICAL = (
     ("GICP multi-scale (small_gicp)", "gicp-multiscale"),
     ("KISS-ICP (pairwise)", "kiss-icp"),
@@ -48,7 +50,7 @@ def free_cores() -> int:
 def classical_methods() -> tuple[dict[str, Any], dict[str, str]]:
     """``({label: method}, {label: reason})``: the classical rows that run here, and those that
     cannot (KISS-ICP without the optional kiss-icp package) with the reason."""
-    from ..baselines import make_baseline
+    from ..evaluation.baselines import make_baseline
 
     methods, skipped = {}, {}
     for label, name in CLASSICAL:
@@ -62,7 +64,9 @@ def classical_methods() -> tuple[dict[str, Any], dict[str, str]]:
 def _score(estimates: Sequence[np.ndarray], gts: np.ndarray, seconds: Sequence[float],
            kind: str) -> tuple[dict[str, Any], tuple[np.ndarray, np.ndarray]]:
     """``(row, (rte (P,), rre (P,)))`` of P (4, 4) estimates against ``gts`` (P, 4, 4)."""
-    from ..metrics import registration_errors, summarize
+    import numpy as np
+
+    from ..evaluation.metrics import registration_errors, summarize
 
     rte, rre = registration_errors(np.stack(estimates), gts)
     row = {**summarize(rte, rre).to_dict(), "ms_per_pair": 1e3 * float(np.median(seconds)), "kind": kind}
@@ -74,14 +78,14 @@ def compare(scans: Sequence[Any], pairs: Sequence[tuple[int, int]], network: Any
     """Register every pair ``(i, j)`` (source ``scans[i]``, target ``scans[j]``) with every method.
 
     Rows: :data:`NETWORK` (``network`` from the identity), :data:`POLISHED` (its estimate
-    polished by :func:`lidarreg.baselines.make_refiner` ``("gicp")``, timed as network plus
+    polished by :func:`lidarreg.evaluation.baselines.make_refiner` ``("gicp")``, timed as network plus
     polish), then ``classical`` in order (each from the identity). Each method is called once
     untimed on the first two scans first (kernels, caches).
 
     Args:
         scans: simulated scans with ``points`` (N, 4) and world ``pose`` (4, 4).
         pairs: P (source, target) indices.
-        network: a harness method (:class:`lidarreg.evaluate.LearnedMethod`).
+        network: a harness method (:class:`lidarreg.evaluation.harness.LearnedMethod`).
         classical: ``{label: method}``.
 
     Returns:
@@ -89,9 +93,11 @@ def compare(scans: Sequence[Any], pairs: Sequence[tuple[int, int]], network: Any
         fields (``rr``, ``rte_mean_success``, ...), ``ms_per_pair`` (median) and ``kind``
         (``"learned"`` or ``"classical"``).
     """
+    import numpy as np
+
     from tqdm import tqdm
 
-    from ..baselines import Refined, make_refiner
+    from ..evaluation.baselines import Refined, make_refiner
 
     gts = np.stack([np.linalg.inv(scans[j].pose) @ scans[i].pose for i, j in pairs])
     polished = Refined(network, make_refiner("gicp"), name=POLISHED)
@@ -170,9 +176,10 @@ def format_table(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
 
 def _attention_figure(model, source: np.ndarray, target: np.ndarray, path: Path) -> Path:
     """Range image of the source (depth) and the initial pose head's weight per pixel."""
+    import numpy as np
     import torch
 
-    from ..plots import _pyplot, _save
+    from ..evaluation.plots import pyplot, save_figure
 
     img = model.project([source])
     with torch.no_grad():
@@ -182,7 +189,7 @@ def _attention_figure(model, source: np.ndarray, target: np.ndarray, path: Path)
     up = np.kron(att, np.ones((int(np.ceil(H / att.shape[0])), int(np.ceil(W / att.shape[1])))))[:H, :W]
     depth = np.linalg.norm(img.xyz[0].cpu().numpy(), axis=-1)
     valid = img.mask[0].cpu().numpy()
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(2, 1, figsize=(12, 3.2), constrained_layout=True)
     axes[0].imshow(np.where(valid, depth, np.nan), aspect="auto", cmap="viridis", interpolation="nearest")
     axes[0].set_title("source range image (depth, m)")
@@ -192,7 +199,7 @@ def _attention_figure(model, source: np.ndarray, target: np.ndarray, path: Path)
         ax.set_xticks([])
         ax.set_yticks([])
     fig.colorbar(shown, ax=axes[1], fraction=0.02)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 @app.command()
@@ -222,19 +229,18 @@ def demo(
     import torch
     from tqdm import tqdm
 
-    import recipes
-
-    from ..evaluate import LearnedMethod
-    from ..plots import plot_recall_curves
-    from ..sim import Simulator
+    from ..data.sim import Simulator
+    from ..evaluation.harness import LearnedMethod
+    from ..evaluation.plots import plot_recall_curves
+    from ..models import registry
 
     if gap >= frames:
         raise UserError(f"--gap {gap} leaves no pair in a drive of {frames} frames: use a gap below --frames")
     threads = threads or free_cores()
     torch.set_num_threads(threads)
     with user_errors("bundled weights"):
-        model = recipes.load_pretrained()
-    card = recipes.pretrained_card()
+        model = registry.load_pretrained()
+    card = registry.pretrained_card()
     sim = Simulator("hdl64", seed=seed)
     scans = list(tqdm(sim.scans(frames), total=frames, unit="scan", desc="simulate hdl64", disable=not progress))
     pairs = [(i, i + gap) for i in range(frames - gap)]

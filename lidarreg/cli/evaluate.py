@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
 from ._app import UserError, app, echo_json, user_errors
-from .register import METHOD_HELP, REFINE_HELP, resolve_method
+from .register import CHECKPOINT_HELP, METHOD_HELP, REFINE_HELP, import_option, resolve_method
 
 
 def _sequences(value: Optional[str]) -> Optional[list[str]]:
@@ -26,7 +26,8 @@ def eval_command(
     protocol: str = typer.Option("frame-gap:10", "--protocol",
                                  help="frame-gap:K, min-distance:D, consecutive, or list:FILE (HRegNet .txt, GeoTransformer .pkl)"),
     method: Optional[str] = typer.Option(None, "--method", help=METHOD_HELP + " (default: pretrained)"),
-    checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="a checkpoint written by recipes.save_model"),
+    checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=CHECKPOINT_HELP),
+    imports: List[str] = import_option(),
     sensor: Optional[str] = typer.Option(None, "--sensor", help="run a learned model with this sensor preset"),
     refine: str = typer.Option("none", "--refine", help=REFINE_HELP),
     sequence: Optional[str] = typer.Option(None, "--sequence",
@@ -58,8 +59,10 @@ def eval_command(
       lidarreg eval --data kitti --protocol list:geotransformer_kitti_test.pkl --method icp --json
 
       lidarreg eval --data sim/00 --protocol min-distance:10 --plot recall.png
+
+      lidarreg eval --data sim/00 --import my_nets --checkpoint runs/my_net/model.safetensors
     """
-    from ..evaluate import DataError, evaluate, open_kitti, parse_protocol
+    from ..evaluation.harness import DataError, evaluate, open_kitti, parse_protocol
 
     if not (rte > 0 and rre > 0):
         raise UserError(f"--rte and --rre must be positive, got {rte} and {rre}")
@@ -70,19 +73,19 @@ def eval_command(
         from pathlib import Path
 
         if (Path(data) / "sequences").is_dir():  # a KITTI root: the list says which sequences
-            from ..evaluate import sequence_label
+            from ..evaluation.harness import sequence_label
 
             seqs = sorted({sequence_label(p.metadata["sequence"]) for p in pairs if p.metadata.get("sequence") is not None})
     with user_errors("--data"):
         datasets = open_kitti(data, seqs)
-    fn = resolve_method(method, None, checkpoint, sensor, refine)
+    fn = resolve_method(method, None, checkpoint, sensor, refine, imports)
     try:
         result = evaluate(datasets, pairs, fn, rte_threshold=rte, rre_threshold=rre,
                           sequences=seqs if isinstance(pairs, list) else None, limit=limit, progress=progress, warmup=warmup)
     except DataError as exc:  # the data's fault; anything else the method raises is a bug: traceback
         raise UserError(str(exc)) from exc
     if plot:
-        from ..plots import plot_recall_curves
+        from ..evaluation.plots import plot_recall_curves
 
         plot_recall_curves({result.method: (result.rte, result.rre)}, plot, rte_threshold=rte, rre_threshold=rre,
                            title=f"{result.method}: {result.protocol}")

@@ -14,11 +14,11 @@ def info(as_json: bool = typer.Option(False, "--json", help="print machine-reada
     Example: lidarreg info --json
     """
     import lidarreg
-    from lidarreg_ops import _build
+    import lidarreg_ops
 
     for kind in ("cpu", "cuda"):
-        _build.ensure_loaded(kind)
-    data = {"version": lidarreg.__version__, "sensors": lidarreg.list_sensors(), "ops": _build.extension_status()}
+        lidarreg_ops.ensure_loaded(kind)
+    data = {"version": lidarreg.__version__, "sensors": lidarreg.list_sensors(), "ops": lidarreg_ops.extension_status()}
     if as_json:
         echo_json(data)
     else:

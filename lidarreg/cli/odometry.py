@@ -5,18 +5,18 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
 from ._app import UserError, app, echo_json, user_errors
-from .register import REFINE_HELP, check_refine, resolve_method
+from .register import CHECKPOINT_HELP, MODEL_HELP, REFINE_HELP, check_refine, import_option, resolve_method
 
 
 def _open_sequence(path: str, sequence: Optional[str]):
     """A KITTIOdometry from a flat folder, ``ROOT --sequence XX``, or ``ROOT/sequences/XX``."""
-    from ..datasets import KITTIOdometry
-    from ..evaluate import sequence_label
+    from ..data.datasets import KITTIOdometry
+    from ..evaluation.harness import sequence_label
 
     p = Path(path)
     with user_errors("SEQUENCE"):
@@ -45,8 +45,9 @@ def odometry_command(
     method: Optional[str] = typer.Option(None, "--method",
                                          help="kiss-icp (KISS-ICP's own pipeline), gicp, icp, gicp-multiscale, "
                                               "'pretrained', a model name or a checkpoint path (default: pretrained)"),
-    model: Optional[str] = typer.Option(None, "--model", help="a bundled or recipes model name"),
-    checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="a checkpoint written by recipes.save_model"),
+    model: Optional[str] = typer.Option(None, "--model", help=MODEL_HELP),
+    checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=CHECKPOINT_HELP),
+    imports: List[str] = import_option(),
     sensor: Optional[str] = typer.Option(None, "--sensor", help="run a learned model with this sensor preset"),
     refine: str = typer.Option("none", "--refine", help=REFINE_HELP + "; not with kiss-icp's own pipeline"),
     frame: str = typer.Option("auto", "--frame", help="auto (camera if calib.txt has Tr, as KITTI's ground truth), camera or lidar"),
@@ -75,9 +76,9 @@ def odometry_command(
     """
     import numpy as np
 
-    from ..baselines import baseline_name
-    from ..datasets import write_kitti_poses
-    from ..odometry import KissICPOdometry, PairwiseOdometry, kitti_odometry_error, lidar_to_camera_poses, run_odometry
+    from ..evaluation.baselines import baseline_name
+    from ..data.datasets import write_kitti_poses
+    from ..evaluation.odometry import KissICPOdometry, PairwiseOdometry, kitti_odometry_error, lidar_to_camera_poses, run_odometry
 
     if frame not in ("auto", "camera", "lidar"):
         raise UserError(f"--frame: expected auto, camera or lidar, got {frame!r}")
@@ -100,10 +101,10 @@ def odometry_command(
         except ImportError as exc:
             raise UserError(str(exc)) from exc
     else:
-        odo = PairwiseOdometry(resolve_method(method, model, checkpoint, sensor, refine))
+        odo = PairwiseOdometry(resolve_method(method, model, checkpoint, sensor, refine, imports))
 
     def scans():
-        from ..io import read_points
+        from ..data.io import read_points
 
         for i in range(n):
             path = ds.paths[i]
@@ -131,7 +132,7 @@ def odometry_command(
         res = kitti_odometry_error(gt, out_poses)
         summary.update({k: v for k, v in res.to_dict().items() if k in ("t_rel", "r_rel", "segments", "length_m", "ate")})
         if plot:
-            from ..plots import plot_trajectory
+            from ..evaluation.plots import plot_trajectory
 
             plot_trajectory(gt, out_poses, plot, title=f"{odo.name}: {sequence_path}")
             summary["plot"] = plot
@@ -169,7 +170,7 @@ def odometry_eval_command(
 
       lidarreg odometry-eval --gt poses/09.txt --est mono_09.txt --align scale
     """
-    from ..odometry import kitti_odometry_error, load_trajectory_pair
+    from ..evaluation.odometry import kitti_odometry_error, load_trajectory_pair
 
     with user_errors():
         G, E, frames, missing = load_trajectory_pair(gt, est)
@@ -177,8 +178,8 @@ def odometry_eval_command(
         raise UserError(f"--align: expected none or scale, got {align!r}")
     res = kitti_odometry_error(G, E, missing_frames=missing, align=align)
     if plot:
-        from ..odometry import scale_aligned
-        from ..plots import plot_trajectory
+        from ..evaluation.odometry import scale_aligned
+        from ..evaluation.plots import plot_trajectory
 
         plot_trajectory(G, scale_aligned(G, E)[0] if align == "scale" else E, plot, title=Path(est).name)
     if as_json:

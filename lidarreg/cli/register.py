@@ -7,17 +7,36 @@ and ``odometry``.
 from __future__ import annotations
 
 import time
-from typing import Any, Optional
+from typing import Any, List, Optional
 
-import numpy as np
 import typer
 
 from ._app import UserError, app, echo_json, user_errors
 
 METHOD_HELP = (
-    "gicp, icp, gicp-multiscale or kiss-icp (classical), 'pretrained' (the bundled RegFormer++), a bundled "
-    "or recipes model name, or a checkpoint path"
+    "gicp, icp, gicp-multiscale or kiss-icp (classical), 'pretrained' (the bundled RegFormer++), the name of "
+    "pretrained weights or of a registered model, or a checkpoint path"
 )
+MODEL_HELP = "the name of pretrained weights or of a registered model (random weights: for smoke tests)"
+CHECKPOINT_HELP = "a checkpoint written by lidarreg.save_model (any registered model)"
+IMPORT_HELP = "import this module (or .py file) first: it registers networks of your own (repeatable)"
+
+
+def import_option() -> Any:
+    """The ``--import MODULE`` option of the commands that take a model."""
+    return typer.Option([], "--import", help=IMPORT_HELP, show_default=False)
+
+
+def import_modules(modules: Optional[List[str]]) -> None:
+    """Import the ``--import`` modules (they register networks), or a :class:`UserError`."""
+    if not modules:
+        return
+    from ..models.registry import import_models
+
+    try:
+        import_models(modules)
+    except ImportError as exc:
+        raise UserError(f"--import: {exc}") from exc
 REFINE_HELP = (
     "polish the method's estimate: none (the method alone) or gicp (GICP started from the estimate, "
     "correspondences up to 3 m then 1 m: pulls in an estimate 1-2 m off)"
@@ -26,7 +45,7 @@ REFINE_HELP = (
 
 def check_refine(refine: Optional[str]) -> Optional[str]:
     """``--refine``: ``None`` for none, else a refiner name; a :class:`UserError` for an unknown one."""
-    from ..baselines import REFINERS
+    from ..evaluation.baselines import REFINERS
 
     if refine is None or refine == "none":
         return None
@@ -36,20 +55,21 @@ def check_refine(refine: Optional[str]) -> Optional[str]:
 
 
 def resolve_method(method: Optional[str] = None, model: Optional[str] = None, checkpoint: Optional[str] = None,
-                   sensor: Optional[str] = None, refine: Optional[str] = None) -> Any:
-    """The harness method of the CLI options (``--refine gicp``: polished by GICP), with every
-    input problem as a :class:`UserError`."""
-    from ..baselines import baseline_name
-    from ..evaluate import get_method
+                   sensor: Optional[str] = None, refine: Optional[str] = None,
+                   imports: Optional[List[str]] = None) -> Any:
+    """The harness method of the CLI options (``--refine gicp``: polished by GICP; ``--import``:
+    modules that register networks), with every input problem as a :class:`UserError`."""
+    from ..evaluation.baselines import baseline_name
+    from ..evaluation.harness import get_method
 
     if sum(x is not None for x in (method, model, checkpoint)) > 1:
         raise UserError("give only one of --method, --model and --checkpoint")
     refine = check_refine(refine)
     if sensor is not None:
-        import lidarreg
+        from ..sensors import list_sensors
 
-        if sensor not in lidarreg.list_sensors():
-            raise UserError(f"--sensor: unknown preset {sensor!r}; presets: {', '.join(lidarreg.list_sensors())}")
+        if sensor not in list_sensors():
+            raise UserError(f"--sensor: unknown preset {sensor!r}; presets: {', '.join(list_sensors())}")
     if baseline_name(method) is not None:
         if sensor is not None:
             raise UserError(f"--sensor only applies to learned models, not to {method}")
@@ -57,8 +77,9 @@ def resolve_method(method: Optional[str] = None, model: Optional[str] = None, ch
             return get_method(method, refine=refine)
         except ImportError as exc:  # kiss-icp is an optional dependency
             raise UserError(str(exc)) from exc
-    from recipes import CheckpointError  # learned methods only: the classical ones do not need recipes
+    from ..models.checkpoint import CheckpointError
 
+    import_modules(imports)
     try:
         with user_errors():
             return get_method(method, model=model, checkpoint=checkpoint, sensor=sensor, refine=refine)
@@ -70,9 +91,9 @@ def resolve_method(method: Optional[str] = None, model: Optional[str] = None, ch
         raise
 
 
-def read_scan(path: str, what: str) -> np.ndarray:
+def read_scan(path: str, what: str) -> Any:
     """The points of a file, or a :class:`UserError` naming it (missing, truncated, empty)."""
-    from ..io import read_points
+    from ..data.io import read_points
 
     with user_errors(what):
         points = read_points(path)
@@ -85,9 +106,10 @@ def read_scan(path: str, what: str) -> np.ndarray:
 def register(
     source: str = typer.Argument(..., help="the source scan (any supported point format)"),
     target: str = typer.Argument(..., help="the target scan"),
-    model: Optional[str] = typer.Option(None, "--model", help="a bundled or recipes model name"),
-    checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="a checkpoint written by recipes.save_model"),
+    model: Optional[str] = typer.Option(None, "--model", help=MODEL_HELP),
+    checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=CHECKPOINT_HELP),
     method: Optional[str] = typer.Option(None, "--method", help=METHOD_HELP),
+    imports: List[str] = import_option(),
     sensor: Optional[str] = typer.Option(None, "--sensor", help="run a learned model with this sensor preset (hdl64, vlp16, ...)"),
     refine: str = typer.Option("none", "--refine", help=REFINE_HELP),
     as_json: bool = typer.Option(False, "--json", help='print {"transform": 4x4 rows, "seconds": s, "method": name}'),
@@ -107,10 +129,14 @@ def register(
       lidarreg register a.pcd b.pcd --method gicp --json
 
       lidarreg register a.bin b.bin --checkpoint model.safetensors --sensor vlp16
+
+      lidarreg register a.bin b.bin --import my_nets --checkpoint runs/my_net/model.safetensors
     """
+    import numpy as np
+
     src = read_scan(source, "source")
     tgt = read_scan(target, "target")
-    fn = resolve_method(method, model, checkpoint, sensor, refine)
+    fn = resolve_method(method, model, checkpoint, sensor, refine, imports)
     t0 = time.perf_counter()
     T = np.asarray(fn(src, tgt, None), dtype=np.float64)
     seconds = time.perf_counter() - t0

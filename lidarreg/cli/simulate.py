@@ -26,7 +26,7 @@ def simulate(
     """
     from tqdm import tqdm
 
-    from ..sim import Simulator, write_kitti_sequence
+    from ..data.sim import Simulator, write_kitti_sequence
 
     try:
         sim = Simulator(sensor, seed=seed, dynamic=not static)

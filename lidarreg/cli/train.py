@@ -1,4 +1,4 @@
-"""``lidarreg train``: train a RegFormer / RegFormer++ recipe from a YAML config."""
+"""``lidarreg train``: train any registered network (a recipe, or one of your own) from a YAML config."""
 
 from __future__ import annotations
 
@@ -21,7 +21,11 @@ Example: lidarreg train configs/regformer_pp_kitti_sim.yaml --resume --max-steps
 
 The run folder (checkpoint.dir, or --out) receives config.yaml, metrics.jsonl,
 tensorboard/, checkpoints/last.pt (written atomically) and the exported model
-(checkpoint.export, read by recipes.load_model).
+(checkpoint.export, read by lidarreg.load_model and by --checkpoint of the commands).
+
+A network of your own: register its builder with @lidarreg.register_model (or
+@recipes.register_model) in a module, and name that module in the config's model.imports
+(or with --import); model.name is the builder's name, model.overrides its keyword arguments.
 
 Several processes (DDP): torchrun --nproc_per_node=4 -m lidarreg train train.yaml;
 data.batch_size is the batch over all processes.
@@ -41,22 +45,29 @@ def train(
     assignments: List[str] = typer.Option([], "--set", help="change a config value, e.g. --set optim.lr=5e-4"),
     dump_config: bool = typer.Option(False, "--dump-config",
                                      help="print the complete config (the defaults, or CONFIG completed) and exit"),
-    model: Optional[str] = typer.Option(None, "--model", help="with --dump-config and no CONFIG: the recipe"),
+    model: Optional[str] = typer.Option(None, "--model", help="with --dump-config and no CONFIG: the model's name"),
+    imports: List[str] = typer.Option([], "--import", show_default=False,
+                                      help="a module (or .py file) that registers networks: added to model.imports"),
     progress: Optional[bool] = typer.Option(None, "--progress/--no-progress",
                                             help="progress bar (default: logging.progress)", show_default=False),
     as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
 ) -> None:
     from ..train import config as C
+    from .register import import_modules
 
+    import_modules(imports)  # before the config is read: it may name a network they register
     with user_errors("train config"):
         if config is None:
             if not dump_config:
                 raise UserError("missing CONFIG.yaml (lidarreg train --dump-config > train.yaml writes one)")
-            cfg = C.default_config(model or "regformer_pp_kitti")
+            cfg = C.default_config(model or "regformer_pp_kitti", tuple(imports))
+            imports = []
         else:
             if model is not None:
                 raise UserError("--model is for --dump-config without CONFIG (set model.name in the config)")
             cfg = C.load_config(config)
+        if imports:  # recorded in the run's config.yaml, so that --resume finds the network too
+            cfg = cfg.override(model={"imports": [*cfg.model.imports, *(i for i in imports if i not in cfg.model.imports)]})
         if assignments:
             cfg = C.apply_overrides(cfg, list(assignments))
         if out is not None:

@@ -1,4 +1,4 @@
-"""``lidarreg.train``: training RegFormer / RegFormer++ (``lidarreg train CONFIG.yaml``).
+"""``lidarreg.train``: training any registered network, the recipes and your own (``lidarreg train CONFIG.yaml``).
 
 * :mod:`~lidarreg.train.config`: the typed YAML config (:class:`TrainConfig`,
   :func:`load_config`, :func:`dump_config`, :func:`default_config`);

@@ -2,7 +2,7 @@
 
 A training run is fully described by one :class:`TrainConfig`::
 
-    model:       which network (a registered recipe) and its overrides
+    model:       which network (a registered model), its keyword arguments, modules to import
     data:        where the pairs come from (the simulator, or a dataset + pair protocol),
                  the augmentation and the batch size
     optim:       Adam and gradient clipping
@@ -65,36 +65,79 @@ class ConfigError(ValueError):
 # ------------------------------------------------------------------------------- sections
 @dataclass(frozen=True)
 class ModelConfig:
-    """The network: a registered recipe and checked overrides of its :class:`recipes.RegFormerConfig`."""
+    """The network: a registered model and its builder's keyword arguments.
+
+    Any network of the model registry trains (``lidarreg.list_models()``: the recipes, the
+    networks of installed packages, and those of the modules in ``imports``).
+    """
 
     name: str = "regformer_pp_kitti"
-    """A name of ``recipes.list_models()``."""
+    """A name of ``lidarreg.list_models()``."""
     overrides: dict[str, Any] = field(default_factory=dict)
-    """Fields of ``recipes.RegFormerConfig`` to change (checked by its ``override``); a ``sensor``
-    may be a preset name or a mapping of ``lidarreg.Sensor`` fields."""
+    """Keyword arguments of the model's builder (``create_model(name, **overrides)``). For the
+    recipes: fields of ``recipes.RegFormerConfig`` to change (checked by its ``override``); a
+    ``sensor`` may be a preset name or a mapping of ``lidarreg.Sensor`` fields."""
     init: Optional[str] = None
-    """Start from the weights of this ``recipes.save_model`` checkpoint (fine-tuning); None: random."""
+    """Start from the weights of this ``lidarreg.save_model`` checkpoint (fine-tuning); None: random."""
     init_partial: bool = False
     """Load only the tensors of ``init`` whose names and shapes fit the model (for example a
     network with another pose head); the others keep their initial values and are listed in
     a warning. False: every tensor must fit."""
+    imports: tuple[str, ...] = ()
+    """Modules to import before the model is looked up, so that the networks they register
+    are known: dotted module names (found as Python finds them from the working directory)
+    or paths of ``.py`` files, e.g. ``[my_package.my_nets]``."""
+
+    def import_modules(self) -> None:
+        """Import :attr:`imports` (raises :class:`ConfigError` naming a module that cannot be imported)."""
+        if not self.imports:
+            return
+        from lidarreg.models.registry import import_models
+
+        try:
+            import_models(self.imports)
+        except ImportError as exc:
+            raise ConfigError(f"model.imports: {exc}") from None
+
+    def check(self) -> Any:
+        """Check the name and the keyword arguments without building the network.
+
+        Returns:
+            The model's typed configuration where its registration provides one (the recipes:
+            a ``recipes.RegFormerConfig``), else None.
+
+        Raises:
+            ConfigError: an unknown model or keyword arguments its builder does not take.
+        """
+        from lidarreg.models.registry import check_model_kwargs, is_model, list_models
+
+        self.import_modules()
+        if not is_model(self.name):
+            raise ConfigError(f"model.name: unknown model {self.name!r}; registered models: "
+                              f"{', '.join(list_models()) or 'none'} (a network of your own: name the module that "
+                              "registers it in model.imports)")
+        try:
+            return check_model_kwargs(self.name, **self.overrides)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"model.overrides: {exc}") from None
 
     def regformer_config(self):
-        """The :class:`recipes.RegFormerConfig` this section describes (raises :class:`ConfigError`)."""
-        import recipes
-        from lidarreg import Sensor
+        """The ``recipes.RegFormerConfig`` of a RegFormer recipe (raises :class:`ConfigError`,
+        also for a network without one)."""
+        config = self.check()
+        if config is None or not hasattr(config, "to_dict"):
+            raise ConfigError(f"model.name: {self.name} is not a RegFormer recipe (it has no RegFormerConfig)")
+        return config
 
-        overrides = dict(self.overrides)
-        if isinstance(overrides.get("sensor"), dict):
-            try:
-                overrides["sensor"] = Sensor(**overrides["sensor"])
-            except (TypeError, ValueError) as exc:
-                raise ConfigError(f"model.overrides.sensor: {exc}") from None
+    def build(self) -> Any:
+        """The network, with initial weights: ``lidarreg.create_model(name, **overrides)``."""
+        from lidarreg.models.registry import create_model
+
+        self.check()
         try:
-            return recipes.get_config(self.name, **overrides)
+            return create_model(self.name, **self.overrides)
         except (TypeError, ValueError) as exc:
-            where = "model.name" if "unknown model" in str(exc) else "model.overrides"
-            raise ConfigError(f"{where}: {exc}") from None
+            raise ConfigError(f"model: {self.name} cannot be built: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -283,7 +326,7 @@ class CheckpointConfig:
     keep: int = 3
     """Numbered checkpoints kept besides ``checkpoints/last.pt`` (0: only last.pt)."""
     export: str = "model.safetensors"
-    """The final model as a plain ``recipes.save_model`` checkpoint (``recipes.load_model`` reads it),
+    """The final model as a plain ``lidarreg.save_model`` checkpoint (``lidarreg.load_model`` reads it),
     written whenever a run stops, relative to ``dir``."""
 
 
@@ -323,14 +366,16 @@ class TrainConfig:
 
 
 # -------------------------------------------------------------------------- functions
-def default_config(model: str = "regformer_pp_kitti") -> TrainConfig:
-    """The default config for one recipe: its name, run folder and (for nuScenes) the +-30 degree yaw."""
-    import recipes
+def default_config(model: str = "regformer_pp_kitti", imports: tuple[str, ...] = ()) -> TrainConfig:
+    """The default config for one registered model: its name, run folder and (for nuScenes) the
+    +-30 degree yaw; ``imports``: modules that register it (``model.imports``)."""
+    from lidarreg.models.registry import is_model, list_models
 
-    if model not in recipes.list_models():
-        raise ConfigError(f"unknown model {model!r}; registered models: {', '.join(recipes.list_models())}")
+    ModelConfig(name=model, imports=tuple(imports)).import_modules()
+    if not is_model(model):
+        raise ConfigError(f"unknown model {model!r}; registered models: {', '.join(list_models())}")
     yaw = 30.0 if "nuscenes" in model else 45.0
-    return TrainConfig(model=ModelConfig(name=model), data=DataConfig(augment=AugmentConfig(max_yaw_deg=yaw)),
+    return TrainConfig(model=ModelConfig(name=model, imports=tuple(imports)), data=DataConfig(augment=AugmentConfig(max_yaw_deg=yaw)),
                        checkpoint=CheckpointConfig(dir=f"runs/{model}"))
 
 
@@ -354,8 +399,9 @@ def load_config(path: str | os.PathLike) -> TrainConfig:
 def dump_config(config: TrainConfig, path: str | os.PathLike | None = None, *, comments: bool = True) -> str:
     """The config as YAML (every key, sections in order); written to ``path`` if given.
 
-    With ``comments``, the fields of the model's :class:`recipes.RegFormerConfig` that
-    ``model.overrides`` may change are listed (commented out) with their current values.
+    With ``comments``, the keyword arguments that ``model.overrides`` may set are listed
+    (commented out) with their current values: the fields of a recipe's
+    ``recipes.RegFormerConfig``, or the parameters of another network's builder.
     """
     text = yaml.dump(config.to_dict(), Dumper=_Dumper, sort_keys=False, default_flow_style=False, width=100)
     if comments:
@@ -485,7 +531,7 @@ def _validate(c: TrainConfig) -> None:
     need(k.every >= 1, "checkpoint.every", f"must be >= 1, got {k.every}")
     need(k.keep >= 0, "checkpoint.keep", f"must be >= 0, got {k.keep}")
     need(bool(k.export), "checkpoint.export", "must name the exported model file")
-    c.model.regformer_config()  # the model name and overrides, checked by recipes.RegFormerConfig.override
+    c.model.check()  # the model name and its keyword arguments (the recipes: RegFormerConfig.override)
 
 
 # --------------------------------------------------------------------- typed building
@@ -638,19 +684,43 @@ _HEADER = """\
 """
 
 
-def _with_model_fields(text: str, config: TrainConfig) -> str:
-    """Insert, above ``overrides:``, the model's config fields as comments."""
+def _model_fields(config: TrainConfig) -> tuple[str, dict[str, Any]] | None:
+    """``(what, {keyword: value})`` that ``model.overrides`` may set, or None."""
     try:
-        fields = config.model.regformer_config().to_dict()
+        typed = config.model.check()
     except ConfigError:
+        return None
+    if typed is not None and hasattr(typed, "to_dict"):
+        fields = {k: v for k, v in typed.to_dict().items() if k != "description"}
+        return f"any field of {type(typed).__module__.split('.')[0]}.{type(typed).__name__}", fields
+    import inspect
+
+    from lidarreg.models.registry import model_entry
+
+    try:
+        sig = inspect.signature(model_entry(config.model.name).builder)
+    except (TypeError, ValueError):
+        return None
+    fields = {}
+    for p in sig.parameters.values():
+        if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD):
+            value = config.model.overrides.get(p.name, None if p.default is p.empty else p.default)
+            fields[p.name] = _plain(value) if isinstance(value, (int, float, str, bool, list, tuple, dict, type(None))) \
+                else repr(value)
+    return "the keyword arguments of its builder", fields
+
+
+def _with_model_fields(text: str, config: TrainConfig) -> str:
+    """Insert, above ``overrides:``, the keyword arguments of the model as comments."""
+    found = _model_fields(config)
+    if found is None:
         return text
+    what, fields = found
     buf = io.StringIO()
     for line in text.splitlines(keepends=True):
         if line.startswith("  overrides:"):
-            buf.write(f"  # overrides may set any field of recipes.RegFormerConfig; {config.model.name} has:\n")
+            buf.write(f"  # overrides may set {what}; {config.model.name} has:\n")
             for k, v in fields.items():
-                if k == "description":
-                    continue
                 shown = yaml.safe_dump({k: v}, default_flow_style=True, sort_keys=False, width=1000).strip()[1:-1]
                 buf.write(f"  #   {shown}\n")
         buf.write(line)

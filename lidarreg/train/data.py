@@ -41,6 +41,7 @@ __all__ = [
     "collate",
     "open_datasets",
     "parse_protocol",
+    "simulator_sensor",
     "simulated_pairs",
     "stage_at",
     "step_seed",
@@ -66,7 +67,7 @@ def parse_protocol(text: str):
     Raises:
         ValueError: an unknown protocol or bad parameters (the message shows the syntax).
     """
-    from lidarreg.pairs import Consecutive, FrameGap, MinDistance
+    from lidarreg.data.pairs import Consecutive, FrameGap, MinDistance
 
     syntax = "frame-gap:K, min-distance:D[,start=every][,rule=fcgf][,max_gap=N] or consecutive"
     if not isinstance(text, str):
@@ -96,7 +97,7 @@ def parse_protocol(text: str):
 # -------------------------------------------------------------------------- datasets
 def open_datasets(cfg: DatasetConfig) -> list:
     """The :mod:`lidarreg.datasets` datasets a :class:`DatasetConfig` names (one per KITTI sequence)."""
-    from lidarreg import datasets as D
+    from lidarreg.data import datasets as D
 
     opts = dict(cfg.options)
     try:
@@ -141,10 +142,23 @@ class DatasetPairs(Dataset):
 
 
 # ------------------------------------------------------------------------- simulator
-def _lidar_model(sensor, model_sensor):
-    from lidarreg.sim import LIDAR_MODELS, LidarModel
+def simulator_sensor(sensor, model_sensor):
+    """The simulator's sensor: ``sensor`` (a preset of ``lidarreg.sim.LIDAR_MODELS`` or a mapping of
+    :class:`lidarreg.sim.LidarModel` fields) or, when it is None, the model's sensor preset
+    ``model_sensor`` (a preset name, or a :class:`lidarreg.Sensor` equal to a preset).
+
+    Raises:
+        ValueError: an unknown preset or field, or no sensor to simulate.
+    """
+    from lidarreg.data.sim import LIDAR_MODELS, LidarModel
 
     if sensor is None:
+        if model_sensor is not None and not isinstance(model_sensor, str):
+            from lidarreg.sensors import SENSOR_PRESETS
+
+            name = getattr(model_sensor, "name", None)
+            if isinstance(name, str) and SENSOR_PRESETS.get(name.lower()) == model_sensor:
+                model_sensor = name
         if not isinstance(model_sensor, str) or model_sensor.lower() not in LIDAR_MODELS:
             raise ValueError("data.simulator.sensor must be given when the model's sensor is not a simulator preset "
                              f"({', '.join(sorted(LIDAR_MODELS))})")
@@ -175,9 +189,9 @@ def _lidar_model(sensor, model_sensor):
 def simulated_pairs(cfg: SimulatorConfig, model_sensor=None) -> Dataset:
     """:class:`lidarreg.sim.SimulatedPairs` of a :class:`SimulatorConfig` (with its scan cache in
     ``cache_dir`` when set). ``model_sensor``: the model's sensor, used when ``cfg.sensor`` is None."""
-    from lidarreg.sim import SimulatedPairs
+    from lidarreg.data.sim import SimulatedPairs
 
-    sensor = _lidar_model(cfg.sensor, model_sensor)
+    sensor = simulator_sensor(cfg.sensor, model_sensor)
     gap = cfg.frame_gap if isinstance(cfg.frame_gap, int) else tuple(cfg.frame_gap)
     return SimulatedPairs(sensor, gap, seed=cfg.seed, length=cfg.length, pairs_per_world=cfg.pairs_per_world,
                           stride=cfg.stride, dynamic=cfg.dynamic, cache_dir=cfg.cache_dir)
@@ -252,7 +266,7 @@ class AugmentedPairs(Dataset):
                 src, tgt, T = tgt, src, se3_inverse(T.double()).to(T.dtype)
         c = self.cfg
         if c.enabled:
-            from lidarreg.augment import augment_pair
+            from lidarreg.data.augment import augment_pair
 
             src, tgt, T = augment_pair(src, tgt, T, rng, max_yaw_deg=stage.get("max_yaw_deg", c.max_yaw_deg),
                                        max_roll_pitch_deg=c.max_roll_pitch_deg,

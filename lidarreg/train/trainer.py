@@ -42,6 +42,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ..models.protocol import loss_total, model_sensor
 from .config import ConfigError, TrainConfig, dump_config
 from .data import STREAM_MODEL, AugmentedPairs, StepSampler, build_pairs, collate, step_seed
 
@@ -54,6 +55,41 @@ CHECKPOINT_FORMAT = "lidarreg-train-1"
 #: the per-step metrics, in the order they are all-reduced
 METRICS = ("loss", "loss_trans", "loss_rot", "l0", "l1", "l2", "l3", "rte_m", "rre_deg", "grad_norm", "k_t", "k_r",
            "skipped")
+#: metrics that only some models have (the parts of a RegistrationLossOutput, the learnable k_t / k_r):
+#: left out of the log for the others
+OPTIONAL_METRICS = ("loss_trans", "loss_rot", "l0", "l1", "l2", "l3", "k_t", "k_r")
+
+
+def _loss_weights(model: nn.Module) -> tuple[Tensor | None, Tensor | None]:
+    """The learnable ``k_t``, ``k_r`` of the model's :class:`lidarreg.RegistrationLoss` (its ``criterion``
+    or the first one among its modules), or ``(None, None)``."""
+    from ..layers.loss import RegistrationLoss
+
+    crit = getattr(model, "criterion", None)
+    if not isinstance(crit, RegistrationLoss):
+        crit = next((m for m in model.modules() if isinstance(m, RegistrationLoss)), None)
+    if crit is None:
+        return None, None
+    return getattr(crit, "k_t", None), getattr(crit, "k_r", None)
+
+
+def _json_default(value: Any) -> Any:
+    import dataclasses
+
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)
+    if hasattr(value, "item"):
+        return value.item()
+    return str(value)
+
+
+def _completed(saved: dict[str, Any]) -> dict[str, Any]:
+    """A saved config with the keys of this version filled in with their defaults (a checkpoint
+    written before a key existed compares equal to the same run now)."""
+    try:
+        return TrainConfig.from_dict(saved).to_dict()
+    except ConfigError:
+        return saved
 
 
 def learning_rate(step: int, config: TrainConfig) -> float:
@@ -151,11 +187,22 @@ class _LossModule(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, source: list[Tensor], target: list[Tensor], T: Tensor) -> tuple[Tensor, ...]:
-        """(total loss, per-level trans, rot, level losses, (B, 4, 4) output transform)."""
+    def forward(self, source: list[Tensor], target: list[Tensor], T: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(total loss, the loss's parts: [trans l0, rot l0, level 0..3] or empty, (B, 4, 4) output transform).
+
+        The parts are those of a :class:`lidarreg.RegistrationLossOutput` (or any loss object with
+        ``trans``, ``rot`` and ``level``); a model whose loss is a plain tensor has none.
+        """
         out = self.model(source, target)
         loss = self.model.loss(out, T)
-        return loss.total, loss.trans, loss.rot, loss.level, out.transform
+        total = loss_total(loss)
+        parts = total.new_zeros(0)
+        trans, rot, level = (getattr(loss, k, None) for k in ("trans", "rot", "level"))
+        if trans is not None and rot is not None and level is not None:
+            lv = level.reshape(-1)[:4]
+            lv = torch.cat([lv, lv.new_full((4 - lv.numel(),), float("nan"))]) if lv.numel() < 4 else lv
+            parts = torch.cat([trans.reshape(-1)[:1], rot.reshape(-1)[:1], lv]).to(total.dtype)
+        return total, parts, out.transform
 
 
 @dataclass
@@ -168,7 +215,7 @@ class TrainResult:
         stopped_by: ``"done"``, ``"max_steps"``, ``"max_minutes"`` or ``"signal"``.
         run_dir: the run folder.
         checkpoint: the last training checkpoint written (``checkpoints/last.pt``).
-        export: the exported ``recipes.save_model`` file.
+        export: the exported ``lidarreg.save_model`` file.
         metrics: the last logged record.
         seconds_per_step: mean wall time of the steps of this call.
     """
@@ -211,7 +258,7 @@ class Trainer:
 
     def __init__(self, config: TrainConfig, *, resume: bool = False, run_dir: str | os.PathLike | None = None,
                  progress: bool | None = None) -> None:
-        import recipes
+        from ..models.checkpoint import CheckpointError, load_model
 
         self.config = config
         self.run_dir = Path(run_dir if run_dir is not None else config.checkpoint.dir)
@@ -232,12 +279,13 @@ class Trainer:
         self._seed_everything(rt.seed)
 
         # the model (initial weights seeded by runtime.seed, the same on every rank)
-        self.model_config = config.model.regformer_config()
-        self.model = recipes.RegFormer(self.model_config)
+        self.model_config = config.model.check()  # the typed config of a recipe, else None
+        self.model = config.model.build()
+        self.model_sensor = model_sensor(self.model)
         if config.model.init:
             try:
-                init = recipes.load_model(config.model.init)
-            except (FileNotFoundError, recipes.CheckpointError) as exc:
+                init = load_model(config.model.init)
+            except (FileNotFoundError, CheckpointError) as exc:
                 raise ConfigError(f"model.init: {exc}") from None
             try:
                 if config.model.init_partial:
@@ -268,7 +316,7 @@ class Trainer:
 
         # data
         try:
-            pairs = build_pairs(config.data, self.model_config.sensor)
+            pairs = build_pairs(config.data, self.model_sensor)
         except (FileNotFoundError, ValueError) as exc:
             raise ConfigError(f"data: {exc}") from None
         self.pairs = pairs
@@ -276,11 +324,11 @@ class Trainer:
         self.validator = None
         v = config.validation
         if v.every and self.is_main:
-            from .data import _lidar_model
+            from .data import simulator_sensor
             from .validation import Validator
 
-            sensor = _lidar_model(v.sensor if v.sensor is not None else config.data.simulator.sensor,
-                                  self.model_config.sensor)
+            sensor = simulator_sensor(v.sensor if v.sensor is not None else config.data.simulator.sensor,
+                                      self.model_sensor)
             cache = v.cache_dir if v.cache_dir is not None else config.data.simulator.cache_dir
             self.validator = Validator(v, sensor, cache)
         self.best: dict[str, Any] | None = None
@@ -411,7 +459,8 @@ class Trainer:
         return {
             "step": self.step,
             "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
-            "model_config": self.model_config.to_dict(),
+            "model_name": self._spec().name,
+            "model_kwargs": json.dumps(self._spec_kwargs()),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict() if self.scaler is not None else None,
@@ -428,9 +477,9 @@ class Trainer:
 
     def load_state(self, state: dict[str, Any]) -> None:
         """Restore a checkpoint of :meth:`state_dict` (checks that it belongs to this run)."""
-        saved = state["config"]
+        saved = _completed(state["config"])
         now = self.config.to_dict()
-        if saved["model"] != now["model"] or state["model_config"] != self.model_config.to_dict():
+        if saved["model"] != now["model"] or self._saved_kwargs(state) != self._spec_kwargs():
             raise ConfigError("the checkpoint was written for another model section: "
                               f"{saved['model']} vs {now['model']} (start a new run folder)")
         if saved["data"] != now["data"] or saved["runtime"]["seed"] != now["runtime"]["seed"]:
@@ -482,11 +531,28 @@ class Trainer:
                 old.unlink(missing_ok=True)
         return last
 
+    def _spec(self):
+        """What the exported checkpoint records: the model's name and keyword arguments."""
+        from ..models.registry import ModelSpec, model_spec
+
+        hook = getattr(self.model, "checkpoint_spec", None)
+        spec = hook() if callable(hook) else model_spec(self.model)
+        return spec if spec is not None else ModelSpec(self.config.model.name, dict(self.config.model.overrides))
+
+    def _spec_kwargs(self) -> Any:
+        return json.loads(json.dumps(self._spec().kwargs, default=_json_default))
+
+    @staticmethod
+    def _saved_kwargs(state: dict[str, Any]) -> Any:
+        if "model_kwargs" in state:
+            return json.loads(state["model_kwargs"])
+        return state.get("model_config")  # a checkpoint of an earlier version: the RegFormerConfig dict
+
     def export(self) -> Path | None:
-        """Write the model as a plain ``recipes.save_model`` checkpoint (rank 0)."""
+        """Write the model as a plain ``lidarreg.save_model`` checkpoint (rank 0)."""
         if not self.is_main:
             return None
-        from recipes import save_model
+        from ..models.checkpoint import save_model
 
         path = self.run_dir / self.config.checkpoint.export
         return save_model(self.model, path, extra=self._export_meta())
@@ -501,7 +567,7 @@ class Trainer:
         model to ``<dir>/best.safetensors`` (its result in ``best.json``)."""
         if self.validator is None:
             return None
-        from recipes import save_model
+        from ..models.checkpoint import save_model
 
         from .validation import as_scalars, is_better
 
@@ -557,15 +623,17 @@ class Trainer:
         self._seed_model(step)
         self.optimizer.zero_grad(set_to_none=True)
         with self._autocast():
-            total, trans, rot, level, transform = self.module(src, tgt, T)
+            total, parts, transform = self.module(src, tgt, T)
         (self.scaler.scale(total) if self.scaler is not None else total).backward()
         with torch.no_grad():
             Tp, Tg = transform.detach().float(), T.float()
-            crit = self.model.criterion
-            m = [total.detach().float(), trans[0].detach().float(), rot[0].detach().float(),
-                 *level.detach().float()[:4], rte(Tp[:, :3, 3], Tg[:, :3, 3]).mean(),
-                 rre_deg(Tp[:, :3, :3], Tg[:, :3, :3]).mean(), torch.zeros(()), crit.k_t.detach().float(),
-                 crit.k_r.detach().float(), torch.zeros(())]
+            nan = torch.full((), float("nan"))
+            p = parts.detach().float().cpu() if parts.numel() == 6 else torch.full((6,), float("nan"))
+            k_t, k_r = _loss_weights(self.model)
+            m = [total.detach().float(), *p, rte(Tp[:, :3, 3], Tg[:, :3, 3]).mean(),
+                 rre_deg(Tp[:, :3, :3], Tg[:, :3, :3]).mean(), torch.zeros(()),
+                 k_t.detach().float() if k_t is not None else nan, k_r.detach().float() if k_r is not None else nan,
+                 torch.zeros(())]
             return torch.stack([x.cpu().to(torch.float64).reshape(()) for x in m])
 
     def _update(self) -> tuple[float, bool]:
@@ -622,6 +690,8 @@ class Trainer:
         stopped_by = "done" if stop_at == total else "max_steps"
         old_handlers = self._install_signal_handlers()
         try:
+            if self.step == 0 and self.config.validation.every:
+                self.validate()  # the start of the learning curve
             if self.step < stop_at:
                 for batch in self._loader(self.step, stop_at):
                     local = self.train_step(batch)
@@ -735,6 +805,8 @@ class Trainer:
         mean = (self._window / n).tolist()
         rec: dict[str, Any] = {"step": self.step}
         for k, v in zip(METRICS, mean):
+            if math.isnan(v) and k in OPTIONAL_METRICS:
+                continue  # a model whose loss has no per-level parts or no learnable weights
             rec[k] = v * n if k == "skipped" else v
         rec["lr"] = learning_rate(self.schedule_step - 1, self.config)
         rec["steps"] = self._window_steps
@@ -798,13 +870,20 @@ def _changed(a: Any, b: Any, prefix: str = "") -> list[str]:
 
 
 def export_training_checkpoint(path: str | os.PathLike, out: str | os.PathLike) -> Path:
-    """Write the model of a training checkpoint as a plain ``recipes.save_model`` file.
+    """Write the model of a training checkpoint as a plain ``lidarreg.save_model`` file.
 
     For taking the weights of a run that is still going (its last or a numbered checkpoint).
+    Works for every registered model (and for the checkpoints of earlier versions, which
+    stored a RegFormer config).
     """
-    from recipes import RegFormer, RegFormerConfig, save_model
+    from ..models.checkpoint import save_model
+    from ..models.registry import create_model
 
     state = load_checkpoint(path)
-    model = RegFormer(RegFormerConfig.from_dict(state["model_config"]))
+    section = state["config"]["model"]
+    TrainConfig.from_dict({"model": section}).model.import_modules()
+    name = state.get("model_name", section["name"])
+    kwargs = Trainer._saved_kwargs(state)
+    model = create_model(name, **(kwargs or {}))
     model.load_state_dict(state["model"], strict=True)
     return save_model(model, out, extra={"train_step": str(state["step"])})

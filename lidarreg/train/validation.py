@@ -6,7 +6,8 @@ data never uses, and scores a model on them in both directions:
 
 * ``rr`` (RTE < 2 m and RRE < 5 deg), ``rte_mean`` / ``rre_mean`` of the successes and
   ``rte_mean_all`` / ``rre_mean_all`` over all pairs, of the output pose; ``rr_forward`` /
-  ``rr_reverse`` per direction;
+  ``rr_reverse``, ``rte_mean_all_forward`` / ``_reverse``, ``rre_mean_all_forward`` /
+  ``_reverse`` per direction;
 * ``rte_l{l}`` / ``rre_l{l}``: the mean errors of every level's pose (0 finest, 3 the
   initial pose);
 * the translation diagnostic: ``corr_x`` / ``corr_y`` / ``corr_z``, the correlation of the
@@ -116,7 +117,7 @@ class Validator:
     def pairs(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, str]]:
         """``[(source (N, 4), target (M, 4), T (4, 4) float64, "forward" | "reverse"), ...]``."""
         if self._pairs is None:
-            from lidarreg.sim import Simulator
+            from lidarreg.data.sim import Simulator
 
             c = self.cfg
             spacing = c.gap + 5
@@ -139,15 +140,17 @@ class Validator:
     def _run(self, model, pairs, inject: bool) -> list[np.ndarray]:
         """(P, 4, 4) estimates of every level (finest first) of ``model`` on ``pairs``."""
         from lidarreg.geometry import se3_to_qt
+        from lidarreg.models.protocol import model_device
 
+        device = model_device(model)
         levels: list[list[np.ndarray]] | None = None
         for i in range(0, len(pairs), self.batch):
             chunk = pairs[i:i + self.batch]
-            src = [torch.from_numpy(np.ascontiguousarray(p[0][:, :3])) for p in chunk]
-            tgt = [torch.from_numpy(np.ascontiguousarray(p[1][:, :3])) for p in chunk]
+            src = [torch.from_numpy(np.ascontiguousarray(p[0][:, :3])).to(device) for p in chunk]
+            tgt = [torch.from_numpy(np.ascontiguousarray(p[1][:, :3])).to(device) for p in chunk]
             kwargs = {}
             if inject:
-                q, t = se3_to_qt(torch.from_numpy(np.stack([p[2] for p in chunk])).float().to(model.device))
+                q, t = se3_to_qt(torch.from_numpy(np.stack([p[2] for p in chunk])).float().to(device))
                 kwargs["init_pose"] = (q, t)
             out = model(src, tgt, **kwargs)
             transforms = list(getattr(out, "transforms", None) or [out.transform])
@@ -158,7 +161,7 @@ class Validator:
         return [np.concatenate(v) for v in (levels or [])]
 
     def __call__(self, model) -> dict[str, float | None]:
-        """Score ``model`` (a RegFormer-style network; restored to its train/eval mode after)."""
+        """Score ``model`` (any network of the model protocol; restored to its train/eval mode after)."""
         pairs = self.pairs()
         gt = np.stack([p[2] for p in pairs])
         was_training = model.training
@@ -172,7 +175,9 @@ class Validator:
             direction = np.array([p[3] for p in pairs])
             for d in ("forward", "reverse"):
                 if (direction == d).any():
-                    res[f"rr_{d}"] = score_estimates(est[direction == d], gt[direction == d])["rr"]
+                    sc = score_estimates(est[direction == d], gt[direction == d])
+                    res[f"rr_{d}"] = sc["rr"]
+                    res[f"rte_mean_all_{d}"], res[f"rre_mean_all_{d}"] = sc["rte_mean_all"], sc["rre_mean_all"]
             for lv, T in enumerate(levels):
                 rte, rre = _errors(T, gt)
                 res[f"rte_l{lv}"], res[f"rre_l{lv}"] = float(rte.mean()), float(rre.mean())

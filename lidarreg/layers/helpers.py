@@ -1,0 +1,115 @@
+"""Small building blocks shared by the layers: masked softmax, the shared MLP, masking and
+flattening of channels-last images, the pixel grid, the k nearest valid points.
+
+>>> import torch
+>>> from lidarreg.layers.helpers import masked_softmax
+>>> masked_softmax(torch.zeros(1, 3), torch.tensor([[True, True, False]]), dim=1)
+tensor([[0.5000, 0.5000, 0.0000]])
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from lidarreg_ops import knn_points
+
+__all__ = [
+    "flatten_image",
+    "flatten_pixels",
+    "make_mlp",
+    "masked_knn",
+    "masked_softmax",
+    "pixel_grid",
+    "zero_invalid",
+]
+
+
+def masked_softmax(logits: Tensor, valid: Tensor, dim: int) -> Tensor:
+    """Softmax of ``logits`` over ``dim`` restricted to ``valid`` entries.
+
+    Invalid entries get weight exactly 0 (whatever their logits, NaN included); a slice
+    without any valid entry gets all zeros (not NaN), with zero gradients.
+
+    Args:
+        logits: (..., C) or any shape.
+        valid: bool, broadcastable to ``logits``.
+        dim: the dimension to normalise over.
+    """
+    valid = valid.expand_as(logits)
+    x = logits.masked_fill(~valid, float("-inf"))
+    m = x.amax(dim, keepdim=True).detach()
+    m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+    e = torch.exp(x - m)
+    s = e.sum(dim, keepdim=True)
+    return e / torch.where(s > 0, s, torch.ones_like(s))
+
+
+def make_mlp(in_channels: int, widths: Sequence[int], *, last_activation: bool = True,
+             negative_slope: float = 0.1) -> nn.Sequential:
+    """Shared (per-point) MLP: ``Linear`` + ``LeakyReLU`` per layer, on channels-last tensors.
+
+    No normalisation layer: batch statistics over padded range images would mix in the
+    empty pixels (PWCLO-Net's 1x1 convolutions use BatchNorm over all points).
+
+    Args:
+        in_channels: input channels.
+        widths: output channels of each layer.
+        last_activation: False leaves the last layer linear (for attention logits).
+    """
+    layers: list[nn.Module] = []
+    c = in_channels
+    for i, w in enumerate(widths):
+        layers.append(nn.Linear(c, w))
+        if last_activation or i < len(widths) - 1:
+            layers.append(nn.LeakyReLU(negative_slope, inplace=True))
+        c = w
+    return nn.Sequential(*layers)
+
+
+def zero_invalid(x: Tensor, mask: Tensor) -> Tensor:
+    """``x`` (..., C) with exact zeros where ``mask`` (...) is False (NaN-safe: a select, not a product)."""
+    return torch.where(mask.unsqueeze(-1), x, torch.zeros((), dtype=x.dtype, device=x.device))
+
+
+def flatten_pixels(x: Tensor) -> Tensor:
+    """A channels-last image (B, h, w, C) as a point set (B, h * w, C), row-major."""
+    return x.reshape(x.shape[0], -1, x.shape[-1])
+
+
+def flatten_image(xyz: Tensor, feat: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """An image level as a point set: ``(xyz (B, n, 3), feat (B, n, C), mask (B, n))``, ``n = h * w``."""
+    return flatten_pixels(xyz), flatten_pixels(feat), mask.reshape(mask.shape[0], -1)
+
+
+def pixel_grid(B: int, h: int, w: int, device: torch.device | str) -> Tensor:
+    """(B, h, w, 2) int64 (row, col) of every pixel (the window centres of a stride-1 search)."""
+    r = torch.arange(h, device=device).view(h, 1).expand(h, w)
+    c = torch.arange(w, device=device).view(1, w).expand(h, w)
+    return torch.stack([r, c], -1).unsqueeze(0).expand(B, h, w, 2)
+
+
+def masked_knn(query: Tensor, query_mask: Tensor, ref: Tensor, ref_mask: Tensor, k: int, *,
+               backend: str | None = None) -> Tensor:
+    """``(B, n, k)`` int64 indices of the ``k`` nearest valid ``ref`` points of each valid query.
+
+    Invalid points are made NaN, which :func:`lidarreg_ops.knn_points` never returns (as a
+    reference) and answers with all -1 (as a query). Not differentiable (indices only).
+
+    Args:
+        query: (B, n, 3); query_mask: (B, n) bool.
+        ref: (B, m, 3); ref_mask: (B, m) bool.
+        k: neighbours.
+        backend: of :func:`lidarreg_ops.knn_points`.
+    """
+    qd = query.detach()
+    if qd.dtype not in (torch.float32, torch.float64):
+        qd = qd.float()
+    rd = ref.detach().to(qd.dtype)
+    nan = torch.full((), float("nan"), dtype=qd.dtype, device=qd.device)
+    q = torch.where(query_mask.unsqueeze(-1), qd, nan).contiguous()
+    r = torch.where(ref_mask.unsqueeze(-1), rd, nan).contiguous()
+    idx, _ = knn_points(q, r, k, backend=backend)
+    return idx
