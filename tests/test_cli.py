@@ -416,3 +416,19 @@ def test_bench_times_a_method_against_gicp():
     assert data["ratio"] == pytest.approx(data["method_ms"] / data["gicp_ms"])
     res = CliRunner().invoke(app, ["bench", str(kitti / "000000.bin")])
     assert res.exit_code != 0
+
+
+def test_cli_threads_wait_passively_unless_told_otherwise():
+    """The CLI sets OMP_WAIT_POLICY=PASSIVE before torch loads (threads that spin collapse on a
+    shared machine), and leaves a value the user gave alone."""
+    import os
+    import subprocess
+    import sys
+
+    code = "import lidarreg.cli, os, sys; print(os.environ['OMP_WAIT_POLICY'], 'torch' in sys.modules)"
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["PASSIVE", "False"]
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "OMP_WAIT_POLICY": "ACTIVE"},
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.split()[0] == "ACTIVE"

@@ -3,11 +3,21 @@
 Every command has ``--help`` with an example; long-running ones show a progress bar;
 ``--json`` prints machine-readable output. User errors exit with status 2 and one line
 naming the problem (no traceback).
+
+The commands run torch's OpenMP threads with ``OMP_WAIT_POLICY=PASSIVE`` unless the
+environment sets it: idle threads then sleep instead of spinning, so a command does not
+collapse when another process holds a core. On two CPU cores, a training step of
+``regformer_pp_kitti`` (64 x 1792, batch 1, 2 threads) took 0.89 s idle and 2.95 s with one
+core busy by default, against 0.92 s and 1.46 s with passive waiting (one thread, busy:
+1.35 s). It is read when torch loads, which for the CLI is after this module.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from . import bench, demo, evaluate, info, odometry, register, simulate, train  # noqa: F401  (register the commands)
 from ._app import UserError, app, run, user_errors
