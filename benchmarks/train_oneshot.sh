@@ -9,7 +9,7 @@
 # the run, scored on the held-out simulator drives and reported on the real KITTI frames).
 # The schedules continue from the step the committed weights had reached (schedule.start: null).
 # Rehearse it on a CPU with a few minutes and a small evaluation:
-#   EVAL_ARGS="--seeds 1000 --frames 14" bash benchmarks/train_oneshot.sh /tmp/oneshot 3 --set validation.pairs_per_seed=1
+#   EVAL_ARGS="--seeds 1000 --frames 14" bash benchmarks/train_oneshot.sh runs/oneshot 3 --set validation.pairs_per_seed=1
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:?usage: train_oneshot.sh OUT MINUTES [--set key=value ...]}
