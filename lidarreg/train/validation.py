@@ -23,12 +23,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 import torch
+
+from lidarreg.evaluation.metrics import registration_errors
 
 from .config import ValidationConfig
 
@@ -38,14 +39,6 @@ __all__ = ["RR_MAX_RRE_DEG", "RR_MAX_RTE_M", "Validator", "as_scalars", "best_ke
 RR_MAX_RTE_M, RR_MAX_RRE_DEG = 2.0, 5.0
 
 
-def _errors(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """RTE (m) and RRE (deg) of (P, 4, 4) estimates against (P, 4, 4) ground truths."""
-    rte = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
-    rel = np.einsum("pji,pjk->pik", est[:, :3, :3], gt[:, :3, :3])
-    cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
-    return rte, np.degrees(np.arccos(cos))
-
-
 def _corr(a: np.ndarray, b: np.ndarray) -> float | None:
     return float(np.corrcoef(a, b)[0, 1]) if a.std() > 1e-9 and b.std() > 1e-9 else None
 
@@ -53,7 +46,7 @@ def _corr(a: np.ndarray, b: np.ndarray) -> float | None:
 def score_estimates(est: np.ndarray, gt: np.ndarray, prefix: str = "") -> dict[str, float | None]:
     """RR, mean RTE / RRE (of the successes and of all pairs) and the translation diagnostic of
     (P, 4, 4) estimates against (P, 4, 4) ground truths; keys start with ``prefix``."""
-    rte, rre = _errors(est, gt)
+    rte, rre = registration_errors(est, gt)
     ok = (rte < RR_MAX_RTE_M) & (rre < RR_MAX_RRE_DEG)
     out: dict[str, float | None] = {
         "rr": float(ok.mean()),
@@ -87,32 +80,17 @@ class Validator:
 
     # ------------------------------------------------------------------- the set
     def _scan(self, sim, seed: int, frame: int, traj) -> tuple[np.ndarray, np.ndarray]:
+        from lidarreg.data.sim.dataset import cached_scan
+
         path = None
         if self.cache_dir is not None:
             import dataclasses
 
             model = self.sensor if isinstance(self.sensor, str) else dataclasses.asdict(self.sensor)
-            key = json.dumps({"format": "val-scans-1", "sensor": model, "seed": int(seed)}, sort_keys=True, default=str)
-            folder = self.cache_dir / ("val_" + hashlib.sha256(key.encode()).hexdigest()[:16])
-            folder.mkdir(parents=True, exist_ok=True)
-            path = folder / f"f{int(frame):05d}.npz"
-            if path.exists():
-                try:
-                    with np.load(path) as f:
-                        return f["points"], f["pose"]
-                except (OSError, ValueError, KeyError):
-                    pass
-        scan = sim.scan(int(frame), traj)
-        if path is not None:
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
-            os.close(fd)
-            try:
-                np.savez(tmp, points=scan.points, pose=scan.pose)
-                os.replace(tmp, path)
-            finally:
-                if os.path.exists(tmp):
-                    os.unlink(tmp)
-        return scan.points, scan.pose
+            key = json.dumps({"format": "val-scans-2", "sensor": model, "seed": int(seed)}, sort_keys=True, default=str)
+            path = self.cache_dir / ("val_" + hashlib.sha256(key.encode()).hexdigest()[:16]) / f"f{int(frame):05d}.npz"
+        points, pose, _ = cached_scan(path, lambda: sim.scan(int(frame), traj))
+        return points, pose
 
     def pairs(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, str]]:
         """``[(source (N, 4), target (M, 4), T (4, 4) float64, "forward" | "reverse"), ...]``."""
@@ -179,7 +157,7 @@ class Validator:
                     res[f"rr_{d}"] = sc["rr"]
                     res[f"rte_mean_all_{d}"], res[f"rre_mean_all_{d}"] = sc["rte_mean_all"], sc["rre_mean_all"]
             for lv, T in enumerate(levels):
-                rte, rre = _errors(T, gt)
+                rte, rre = registration_errors(T, gt)
                 res[f"rte_l{lv}"], res[f"rre_l{lv}"] = float(rte.mean()), float(rre.mean())
             if len(levels) > 1:
                 coarse = score_estimates(levels[-1], gt)

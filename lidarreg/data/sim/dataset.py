@@ -34,6 +34,7 @@ __all__ = [
     "KITTI_P",
     "KITTI_TR",
     "SimulatedPairs",
+    "cached_scan",
     "camera_to_lidar_poses",
     "collate_pairs",
     "lidar_to_camera_poses",
@@ -205,29 +206,15 @@ class SimulatedPairs(Dataset):
     def scan(self, w: int, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """``(points (N, 4) float32, world pose (4, 4) float64, labels (N,) uint8 or None)`` of frame
         ``frame`` of drive ``w`` (from the cache when there; labels only when ``with_labels``)."""
-        path = None if self.cache is None else self.cache / f"w{int(w):07d}_f{int(frame):05d}.npz"
-        if path is not None and path.exists():
-            try:
-                with np.load(path) as f:
-                    if not self.with_labels or "labels" in f:
-                        return f["points"], f["pose"], (f["labels"] if self.with_labels else None)
-            except (OSError, ValueError, KeyError):  # a damaged file: simulate again
-                pass
-        sim = self._simulator(int(w))
-        # one trajectory per drive, long enough for every gap (prefixes of a drive agree)
-        scan = sim.scan(int(frame), sim.trajectory(max(int(frame) + 1, (self.pairs_per_world + 1) * self.stride + 64)))
-        if path is not None:
-            import tempfile
+        def simulate():
+            sim = self._simulator(int(w))
+            # one trajectory per drive, long enough for every gap (prefixes of a drive agree)
+            traj = sim.trajectory(max(int(frame) + 1, (self.pairs_per_world + 1) * self.stride + 64))
+            return sim.scan(int(frame), traj)
 
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
-            os.close(fd)
-            try:
-                np.savez(tmp, points=scan.points, pose=scan.pose, labels=scan.labels)
-                os.replace(tmp, path)
-            finally:
-                if os.path.exists(tmp):
-                    os.unlink(tmp)
-        return scan.points, scan.pose, (scan.labels if self.with_labels else None)
+        path = None if self.cache is None else self.cache / f"w{int(w):07d}_f{int(frame):05d}.npz"
+        points, pose, labels = cached_scan(path, simulate)
+        return points, pose, (labels if self.with_labels else None)
 
     def pair(self, i: int, gap: int | None = None, *, reverse: bool = False):
         """Item ``i`` with another frame gap (None: the item's own) and/or reversed (source and
@@ -249,6 +236,32 @@ class SimulatedPairs(Dataset):
 
     def __getitem__(self, i: int):
         return self.pair(int(i))
+
+
+def cached_scan(path: Path | None, simulate) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(points, pose, labels)`` of a scan from its cache file ``path`` (``.npz``), or from
+    ``simulate()`` (a :class:`~lidarreg.sim.SimulatedScan`), then written to ``path`` atomically
+    (a temporary file renamed). ``path=None``: no cache. A damaged file is simulated again."""
+    if path is not None and path.exists():
+        try:
+            with np.load(path) as f:
+                return f["points"], f["pose"], f["labels"]
+        except (OSError, ValueError, KeyError):
+            pass
+    scan = simulate()
+    if path is not None:
+        import tempfile
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
+        os.close(fd)
+        try:
+            np.savez(tmp, points=scan.points, pose=scan.pose, labels=scan.labels)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    return scan.points, scan.pose, scan.labels
 
 
 def collate_pairs(batch):
