@@ -9,11 +9,12 @@
 #   lidarreg train configs/regformer_pp_kitti_sim.yaml --resume --max-minutes 60   # every next one
 #
 # Pairs from simulated drives through procedural cities, swapped at random (both directions),
-# with a curriculum on the frame gap and the yaw augmentation (schedule.stages); validation on
-# ten held-out drives (seeds 2000-2009) every 100 steps keeps the best model in
-# <dir>/best.safetensors. The head is the weighted-Procrustes one (docs/procrustes.md: why).
+# with a yaw augmentation and frame gaps up to 12 (schedule.stages); validation on ten held-out
+# drives (seeds 2000-2009) every 100 steps keeps the best model in <dir>/best.safetensors.
+# The coarse yaw and translation come from the bird's-eye-view structure search
+# (docs/bev_search.md: why); the network learns the rotation head and the refiner.
 model:
-  name: regformer_pp_kitti_kabsch
+  name: regformer_pp_kitti_bev
   overrides: {}
   init: recipes/weights/regformer_pp_kitti_sim.safetensors
   init_partial: true
@@ -40,7 +41,7 @@ data:
   shuffle: true
   num_workers: 0
 optim:
-  lr: 5.0e-4
+  lr: 3.0e-4
   betas: [0.9, 0.999]
   eps: 1.0e-8
   weight_decay: 0.0
@@ -54,10 +55,7 @@ schedule:
   warmup_steps: 0
   start: null
   stages:
-    - {step: 0, frame_gap: [1, 5], max_yaw_deg: 5.0}
-    - {step: 300, frame_gap: [1, 8], max_yaw_deg: 10.0}
-    - {step: 800, frame_gap: [1, 10], max_yaw_deg: 15.0}
-    - {step: 1500, frame_gap: [1, 12], max_yaw_deg: 15.0}
+    - {step: 0, frame_gap: [1, 12], max_yaw_deg: 10.0}
 runtime:
   seed: 0
   deterministic: true

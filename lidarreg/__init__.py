@@ -41,6 +41,7 @@ _EXPORTS: dict[str, str] = {
     # layers
     **dict.fromkeys(("ASSOCIATIONS", "create_association"), "lidarreg.layers.association"),
     **dict.fromkeys(("AllToAllGathering", "BATOutput", "BijectiveAssociation"), "lidarreg.layers.bat"),
+    **dict.fromkeys(("BEVPoseSearch", "BEVSearchOutput", "bev_structure_map"), "lidarreg.layers.bev_search"),
     **dict.fromkeys(("AttentiveCostVolume", "FlowEmbedding3DFlow", "PWCLOCostVolume"), "lidarreg.layers.cost_volume"),
     "KernelPatchEmbedding": "lidarreg.layers.embedding",
     **dict.fromkeys(("RegistrationLoss", "RegistrationLossOutput"), "lidarreg.layers.loss"),

@@ -73,6 +73,17 @@ class RegFormerConfig:
     """Initial pose at level 3: ``regression`` (the paper's PoseHead, Eq. 13-15) or ``procrustes``
     (a weighted Procrustes solve on the soft correspondences of the transport plan,
     :class:`lidarreg.ProcrustesPoseHead`; not in the paper, docs/procrustes.md)."""
+    coarse_pose: str = "head"
+    """Where the level-3 pose comes from: ``head`` (the pose head alone, the paper) or
+    ``bev_search`` (the head's rotation with its yaw corrected, and the translation, by a
+    bird's-eye-view structure-map search, :class:`lidarreg.BEVPoseSearch`; not in the paper,
+    docs/bev_search.md)."""
+    bev_cell: float = 1.0
+    bev_extent: float = 40.0
+    bev_max_shift: float = 16.0
+    bev_yaw_range_deg: float = 15.0
+    bev_yaw_step_deg: float = 1.5
+    bev_min_height: float = 0.3
     head_mlp: tuple[int, ...] = (128, 64)
     refine_windows: tuple[tuple[int, int], ...] = ((11, 41), (7, 25), (5, 15))
     refine_k_target: tuple[int, ...] = (10, 6, 6)
@@ -105,6 +116,8 @@ class RegFormerConfig:
             raise ValueError(f"loss_alpha needs one weight per level (4), got {self.loss_alpha}")
         if self.pose_head not in ("regression", "procrustes"):
             raise ValueError(f"pose_head must be 'regression' or 'procrustes', got {self.pose_head!r}")
+        if self.coarse_pose not in ("head", "bev_search"):
+            raise ValueError(f"coarse_pose must be 'head' or 'bev_search', got {self.coarse_pose!r}")
         if self.rows not in (None, "elevation", "ring"):
             raise ValueError(f"rows must be None, 'elevation' or 'ring', got {self.rows!r}")
 

@@ -50,23 +50,36 @@ def regformer_pp_argoverse() -> RegFormerConfig:
     return _base("av2", True, "RegFormer++ for Argoverse 2 (two stacked VLP-32C, 64x1792, up_lidar frame)")
 
 
-# ----------------------------------------- the correspondence (Procrustes) pose head
-def _procrustes(name: str, base, description: str) -> None:
+# ------------------------------------- the deviations from the paper: variants of the networks
+def _variant(name: str, base, description: str, paper_ref: str, **changes) -> None:
     def make() -> RegFormerConfig:
-        return base.make_config().override(pose_head="procrustes", description=description)
+        return base.make_config().override(description=description, **changes)
 
-    regformer_recipe(make, name=name, paper_ref="not in the paper: initial pose by weighted Procrustes (docs/procrustes.md)")
+    regformer_recipe(make, name=name, paper_ref=paper_ref)
 
 
-#: the networks with the Procrustes head instead of the regression head: (name, base, description)
-PROCRUSTES_VARIANTS = [
-    ("regformer_pp_kitti_kabsch", regformer_pp_kitti, "RegFormer++ for KITTI, initial pose by weighted Procrustes"),
-    ("regformer_kitti_kabsch", regformer_kitti, "RegFormer for KITTI, initial pose by weighted Procrustes"),
+_KABSCH = "not in the paper: initial pose by weighted Procrustes (docs/procrustes.md)"
+_BEV = "not in the paper: coarse yaw and translation by BEV structure search (docs/bev_search.md)"
+
+#: the networks with a coarse pose that is not the paper's:
+#: (name, base, description, reference, config changes)
+VARIANTS = [
+    ("regformer_pp_kitti_kabsch", regformer_pp_kitti, "RegFormer++ for KITTI, initial pose by weighted Procrustes",
+     _KABSCH, dict(pose_head="procrustes")),
+    ("regformer_kitti_kabsch", regformer_kitti, "RegFormer for KITTI, initial pose by weighted Procrustes",
+     _KABSCH, dict(pose_head="procrustes")),
     ("regformer_pp_nuscenes_kabsch", regformer_pp_nuscenes,
-     "RegFormer++ for nuScenes, initial pose by weighted Procrustes"),
+     "RegFormer++ for nuScenes, initial pose by weighted Procrustes", _KABSCH, dict(pose_head="procrustes")),
+    ("regformer_pp_kitti_bev", regformer_pp_kitti,
+     "RegFormer++ for KITTI, coarse yaw and translation by BEV structure search", _BEV, dict(coarse_pose="bev_search")),
+    ("regformer_kitti_bev", regformer_kitti,
+     "RegFormer for KITTI, coarse yaw and translation by BEV structure search", _BEV, dict(coarse_pose="bev_search")),
+    ("regformer_pp_nuscenes_bev", regformer_pp_nuscenes,
+     "RegFormer++ for nuScenes, coarse yaw and translation by BEV structure search", _BEV,
+     dict(coarse_pose="bev_search")),
 ]
-for _name, _builder, _desc in PROCRUSTES_VARIANTS:
-    _procrustes(_name, _builder, _desc)
+for _name, _builder, _desc, _ref, _changes in VARIANTS:
+    _variant(_name, _builder, _desc, _ref, **_changes)
 
 
 # ------------------------------------------------------------------ ablations

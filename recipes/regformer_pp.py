@@ -4,7 +4,8 @@
         ──backbone (shared weights)──▶ pyramids, levels 0..3 (16x224 .. 4x28)
         ──association (BAT: self/cross window attention, all-to-all)──▶ FE at level 3
         ──FeatureOT (RegFormer++ only)──▶ ME = FE ⊕ FE_trans ⊕ SF
-        ──PoseHead──▶ (q3, t3) ──PWCPoseRefiner (levels 2, 1, 0)──▶ (q0, t0) ──▶ 4x4
+        ──PoseHead──▶ (q3, t3) [──BEVPoseSearch (coarse_pose="bev_search")──▶ (q3, t3)]
+        ──PWCPoseRefiner (levels 2, 1, 0)──▶ (q0, t0) ──▶ 4x4
 
 There is no model code here beyond the composition: every box is a layer of
 :mod:`lidarreg`, chosen and sized by :class:`recipes.RegFormerConfig`.
@@ -18,7 +19,7 @@ from einops import rearrange
 from torch import Tensor, nn
 
 from lidarreg.geometry import se3_from_qt, se3_to_qt
-from lidarreg.layers import (FeatureOT, PoseHead, ProcrustesPoseHead, PWCPoseRefiner, PyramidLevel, RangeImage,
+from lidarreg.layers import (BEVPoseSearch, FeatureOT, PoseHead, ProcrustesPoseHead, PWCPoseRefiner, PyramidLevel, RangeImage,
                              RangeProjection, RegistrationLoss, log_sinkhorn, soft_correspondences)
 from lidarreg.models import ModelSpec, RegistrationModel, RegistrationOutput, model_spec
 
@@ -62,6 +63,12 @@ class RegFormer(RegistrationModel, nn.Module):
             self.pose_head = ProcrustesPoseHead(me_channels, ch[3], mlp=head_mlp)
         else:
             self.pose_head = PoseHead(me_channels, ch[3], mlp=head_mlp)
+        self.coarse_search = (
+            BEVPoseSearch(cell=c.bev_cell, extent=c.bev_extent, max_shift=c.bev_max_shift,
+                          yaw_range_deg=c.bev_yaw_range_deg, yaw_step_deg=c.bev_yaw_step_deg,
+                          min_height=c.bev_min_height)
+            if c.coarse_pose == "bev_search" else None
+        )
         self.refiner = PWCPoseRefiner(
             (ch[0], ch[1], ch[2], me_channels), windows_target=c.refine_windows, k_target=c.refine_k_target,
             head_mlp=c.head_mlp, detach_pose=c.refine_detach_pose, backend=c.ops_backend,
@@ -139,6 +146,8 @@ class RegFormer(RegistrationModel, nn.Module):
                                              return_logits=True)
         else:
             q3, t3_, logits = self.pose_head(me, _flat(s3.feat), mask3, return_logits=True)
+        if self.coarse_search is not None:  # the head's yaw corrected, the translation searched
+            q3, t3_, _ = self.coarse_search(_flat(src_xyz), src_mask.flatten(1), _flat(tgt_xyz), tgt_mask.flatten(1), q3)
         if init_pose is not None:
             q3, t3_ = (x.to(q3) for x in init_pose)
         h3, w3 = s3.mask.shape[1:]

@@ -21,6 +21,7 @@ module                    holds
 ``optimal_transport``     :class:`FeatureOT` and the log-domain Sinkhorn
 ``pose``                  :class:`PoseHead` (pose regression)
 ``procrustes``            :class:`ProcrustesPoseHead` (pose from soft correspondences)
+``bev_search``            :class:`BEVPoseSearch` (coarse yaw and translation from BEV structure)
 ``refinement``            :class:`PWCPoseRefiner` and its set upconv
 ``loss``                  :class:`RegistrationLoss`
 ``checks``                the input checks the layers share
@@ -31,6 +32,7 @@ Every name below is also exported by :mod:`lidarreg` itself (``lidarreg.PoseHead
 """
 
 from .association import ASSOCIATIONS, create_association
+from .bev_search import BEVPoseSearch, BEVSearchOutput, bev_structure_map
 from .bat import AllToAllGathering, BATOutput, BijectiveAssociation
 from .cost_volume import AttentiveCostVolume, FlowEmbedding3DFlow, PWCLOCostVolume
 from .embedding import KernelPatchEmbedding
@@ -50,6 +52,8 @@ __all__ = [
     "AllToAllGathering",
     "AttentiveCostVolume",
     "BATOutput",
+    "BEVPoseSearch",
+    "BEVSearchOutput",
     "BijectiveAssociation",
     "FeatureOT",
     "FlowEmbedding3DFlow",
@@ -72,6 +76,7 @@ __all__ = [
     "RingRecoveryError",
     "SetUpConv",
     "WindowAttention",
+    "bev_structure_map",
     "create_association",
     "downsample_mask",
     "log_sinkhorn",

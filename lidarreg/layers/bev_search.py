@@ -1,0 +1,195 @@
+"""Coarse pose by correlating bird's-eye-view structure maps (yaw and translation search).
+
+A vehicle-mounted scanner moves mostly in the ground plane, and the upright structure it
+sees (walls, poles, trunks, parked cars) looks the same from above in both scans. This layer
+turns each scan into a bird's-eye-view *structure map* -- a grid cell is 1 where the points
+in it span more than ``min_height`` vertically, so that the ground (and with it the sensor's
+mounting height and the road's slope) drops out -- and finds the yaw ``psi`` and the shift
+``s`` that best lay the source's map onto the target's:
+
+    score(psi, s) = sum_cells  S_psi(u) * T(u + s),     (psi*, s*) = argmax score
+
+where ``S_psi`` is the source map rotated by ``psi``; the shift gets a sub-cell parabolic
+refinement. The yaw is searched around the yaw of a given rotation (the pose head's), so the
+head's roll and pitch are kept and its yaw is corrected by at most ``yaw_range_deg``. The
+result is a coarse pose (within about a cell and a yaw step) for a learned refiner; the layer
+has no parameters and no gradient flows through the search (the rotation keeps the gradient
+of the rotation it was given).
+
+This is not in the paper: RegFormer++ regresses the coarse translation from pooled features
+(Sec. 3.7). ``docs/bev_search.md`` says why the toolkit offers this instead, and what it costs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..geometry import quat_mul, quat_to_matrix
+from .checks import check_mask, check_tensor
+
+__all__ = ["BEVPoseSearch", "BEVSearchOutput", "bev_structure_map"]
+
+
+def bev_structure_map(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, extent: float = 40.0,
+                      min_height: float = 0.3) -> Tensor:
+    """Bird's-eye-view structure maps of a batch of clouds.
+
+    Args:
+        xyz: (B, N, 3) points (x, y in the ground plane, z up).
+        mask: (B, N) bool, the valid points.
+        cell: side of a grid cell (m).
+        extent: the grid covers ``[-extent, extent)`` in x and y (m).
+        min_height: a cell is structure where its points span more than this vertically (m).
+
+    Returns:
+        (B, G, G) float maps, ``G = round(2 * extent / cell)``; ``map[b, i, j]`` is the cell
+        ``x in [-extent + i * cell, ...)``, ``y in [-extent + j * cell, ...)``; 1 for structure,
+        else 0.
+    """
+    check_tensor(xyz, "xyz", "(B, N, 3)", ndim=3, last=3, floating=True)
+    check_mask(mask, "mask", xyz.shape[:2], dims="(B, N)")
+    if cell <= 0 or extent <= 0:
+        raise ValueError(f"cell and extent must be positive, got cell={cell}, extent={extent}")
+    B = xyz.shape[0]
+    G = int(round(2 * extent / cell))
+    p = xyz.detach().float()
+    ij = torch.floor((p[..., :2] + extent) / cell).long()
+    ok = mask & (ij >= 0).all(-1) & (ij < G).all(-1) & torch.isfinite(p).all(-1)
+    batch = torch.arange(B, device=p.device)[:, None].expand_as(ok)
+    lin = (batch * G * G + ij[..., 0] * G + ij[..., 1])[ok]
+    z = p[..., 2][ok]
+    hi = torch.full((B * G * G,), -math.inf, device=p.device).scatter_reduce(0, lin, z, "amax")
+    lo = torch.full((B * G * G,), math.inf, device=p.device).scatter_reduce(0, lin, z, "amin")
+    return ((hi - lo) > min_height).float().view(B, G, G)
+
+
+class BEVSearchOutput(tuple):
+    """``(q, t, score)``: the searched pose and the best score of each pair."""
+
+    __slots__ = ()
+
+    def __new__(cls, q: Tensor, t: Tensor, score: Tensor):  # noqa: D102
+        return super().__new__(cls, (q, t, score))
+
+    q = property(lambda self: self[0], doc="(B, 4) rotation (w, x, y, z): the given one with its yaw corrected.")
+    t = property(lambda self: self[1], doc="(B, 3) translation (z = 0), no gradient.")
+    score = property(lambda self: self[2], doc="(B,) overlap of the best placement (structure cells).")
+
+
+class BEVPoseSearch(nn.Module):
+    """Yaw and translation of a source cloud onto a target by structure-map correlation.
+
+    Args:
+        cell: grid cell (m); the translation is found to about a tenth of it.
+        extent: half side of the maps (m); points farther out in x or y are not used.
+        max_shift: the translation is searched in ``[-max_shift, max_shift]`` in x and y (m).
+        yaw_range_deg: the yaw is searched within this many degrees of the given rotation's yaw
+            (0: the given yaw is kept).
+        yaw_step_deg: spacing of the yaw candidates (degrees).
+        min_height: vertical span that makes a cell structure (m), see :func:`bev_structure_map`.
+
+    ``forward(src_xyz (B, N, 3), src_mask (B, N), tgt_xyz (B, M, 3), tgt_mask (B, M), q (B, 4))``
+    returns a :class:`BEVSearchOutput` ``(q (B, 4), t (B, 3), score (B,))`` such that
+    ``R(q) @ source + t ~ target``; ``q`` is ``q_yaw * q_given`` with the searched yaw
+    correction ``q_yaw`` (a constant), so the gradient reaches the given rotation.
+    """
+
+    def __init__(self, cell: float = 1.0, extent: float = 40.0, max_shift: float = 16.0,
+                 yaw_range_deg: float = 15.0, yaw_step_deg: float = 1.5, min_height: float = 0.3) -> None:
+        super().__init__()
+        if cell <= 0 or extent <= 0 or max_shift < 0 or yaw_range_deg < 0 or yaw_step_deg <= 0:
+            raise ValueError(f"BEVPoseSearch: cell, extent, yaw_step_deg must be positive and max_shift, "
+                             f"yaw_range_deg non-negative, got cell={cell}, extent={extent}, "
+                             f"max_shift={max_shift}, yaw_range_deg={yaw_range_deg}, yaw_step_deg={yaw_step_deg}")
+        self.cell, self.extent, self.min_height = float(cell), float(extent), float(min_height)
+        self.shift_cells = int(math.ceil(max_shift / cell))
+        n = int(math.floor(yaw_range_deg / yaw_step_deg + 1e-9))
+        self.register_buffer("yaw_offsets", torch.arange(-n, n + 1, dtype=torch.float32) * math.radians(yaw_step_deg),
+                             persistent=False)
+
+    def extra_repr(self) -> str:
+        return (f"cell={self.cell}, extent={self.extent}, max_shift={self.shift_cells * self.cell}, "
+                f"yaw_candidates={self.yaw_offsets.numel()}, min_height={self.min_height}")
+
+    @torch.no_grad()
+    def _search(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
+                R: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        B = src_xyz.shape[0]
+        c, S = self.cell, self.shift_cells
+        # the source's structure cells, with the given roll / pitch applied, as 2-D centres
+        R = R.float()
+        yaw = torch.atan2(R[:, 1, 0], R[:, 0, 0])
+        c0, s0 = torch.cos(-yaw), torch.sin(-yaw)
+        Rz0_inv = torch.zeros_like(R)
+        Rz0_inv[:, 0, 0], Rz0_inv[:, 0, 1], Rz0_inv[:, 1, 0], Rz0_inv[:, 1, 1] = c0, -s0, s0, c0
+        Rz0_inv[:, 2, 2] = 1.0
+        tilt = Rz0_inv @ R  # R = Rz(yaw) @ tilt
+        src = src_xyz.detach().float() @ tilt.transpose(1, 2)
+        smap = bev_structure_map(src, src_mask, cell=c, extent=self.extent, min_height=self.min_height)
+        tmap = bev_structure_map(tgt_xyz, tgt_mask, cell=c, extent=self.extent, min_height=self.min_height)
+        G = smap.shape[-1]
+        axis = (torch.arange(G, device=smap.device, dtype=torch.float32) + 0.5) * c - self.extent
+        # rotate the source maps by every candidate yaw (nearest-cell resampling of the centres)
+        psi = yaw[:, None] + self.yaw_offsets[None]  # (B, Y)
+        Y = psi.shape[1]
+        b_idx, ii, jj = torch.nonzero(smap > 0, as_tuple=True)
+        x, y = axis[ii], axis[jj]
+        cp, sp = torch.cos(psi[b_idx]), torch.sin(psi[b_idx])  # (P, Y)
+        xr, yr = cp * x[:, None] - sp * y[:, None], sp * x[:, None] + cp * y[:, None]
+        ri = torch.floor((xr + self.extent) / c).long()
+        rj = torch.floor((yr + self.extent) / c).long()
+        inside = (ri >= 0) & (ri < G) & (rj >= 0) & (rj < G)
+        k = (b_idx[:, None] * Y + torch.arange(Y, device=smap.device)[None]).expand_as(ri)
+        rotated = torch.zeros(B * Y * G * G, device=smap.device)
+        rotated[(k * G * G + ri * G + rj)[inside]] = 1.0
+        # correlate every rotated source map with its target map over the shifts (one grouped conv)
+        target = F.pad(tmap[None], (S, S, S, S))  # (1, B, G + 2S, G + 2S)
+        score = F.conv2d(target, rotated.view(B * Y, 1, G, G), groups=B)[0]  # (B * Y, 2S + 1, 2S + 1)
+        score = score.view(B, Y, 2 * S + 1, 2 * S + 1)
+        flat = score.flatten(1)
+        best, arg = flat.max(1)
+        yi, rem = arg // ((2 * S + 1) ** 2), arg % ((2 * S + 1) ** 2)
+        si, sj = rem // (2 * S + 1), rem % (2 * S + 1)
+        sub = score[torch.arange(B, device=score.device), yi]  # (B, 2S + 1, 2S + 1)
+        di = _parabolic(sub, si, sj, 1)
+        dj = _parabolic(sub, si, sj, 2)
+        t = torch.zeros(B, 3, device=score.device)
+        t[:, 0] = (si.float() - S + di) * c
+        t[:, 1] = (sj.float() - S + dj) * c
+        return self.yaw_offsets[yi], t, best
+
+    def forward(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
+                q: Tensor) -> BEVSearchOutput:
+        """See the class docstring."""
+        check_tensor(src_xyz, "src_xyz", "(B, N, 3)", ndim=3, last=3, floating=True)
+        check_tensor(tgt_xyz, "tgt_xyz", "(B, M, 3)", ndim=3, last=3, floating=True)
+        check_mask(src_mask, "src_mask", src_xyz.shape[:2], dims="(B, N)")
+        check_mask(tgt_mask, "tgt_mask", tgt_xyz.shape[:2], dims="(B, M)")
+        if q.shape != (src_xyz.shape[0], 4) or tgt_xyz.shape[0] != src_xyz.shape[0]:
+            raise ValueError(f"q must be (B, 4) with B = {src_xyz.shape[0]} and the clouds one batch, got q "
+                             f"{tuple(q.shape)}, source {tuple(src_xyz.shape)}, target {tuple(tgt_xyz.shape)}")
+        dyaw, t, score = self._search(src_xyz, src_mask, tgt_xyz, tgt_mask, quat_to_matrix(q.detach()))
+        half = 0.5 * dyaw.to(q.dtype)
+        q_yaw = torch.stack([torch.cos(half), torch.zeros_like(half), torch.zeros_like(half), torch.sin(half)], -1)
+        return BEVSearchOutput(quat_mul(q_yaw, q), t.to(q.dtype), score)
+
+
+def _parabolic(score: Tensor, si: Tensor, sj: Tensor, dim: int) -> Tensor:
+    """Sub-cell offset (in [-0.5, 0.5]) of the peak at (si, sj) of (B, n, n) scores along dim 1 or 2."""
+    n = score.shape[-1]
+    b = torch.arange(score.shape[0], device=score.device)
+    centre = si if dim == 1 else sj
+    lo, hi = (centre - 1).clamp(0, n - 1), (centre + 1).clamp(0, n - 1)
+    if dim == 1:
+        f0, fm, fp = score[b, si, sj], score[b, lo, sj], score[b, hi, sj]
+    else:
+        f0, fm, fp = score[b, si, sj], score[b, si, lo], score[b, si, hi]
+    den = fm - 2 * f0 + fp
+    off = torch.where(den < 0, 0.5 * (fm - fp) / den.where(den < 0, torch.ones_like(den)), torch.zeros_like(den))
+    edge = (centre == 0) | (centre == n - 1)
+    return off.clamp(-0.5, 0.5).masked_fill(edge, 0.0)
+
