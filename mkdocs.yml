@@ -82,6 +82,7 @@ nav:
       - Geometry: geometry.md
       - Pose and refinement: refinement.md
       - Pose from correspondences: procrustes.md
+      - Coarse pose from BEV structure: bev_search.md
       - Loss: loss.md
   - API reference:
       - lidarreg: api/lidarreg.md

@@ -74,6 +74,8 @@ __all__ = [
     "AllToAllGathering",
     "AttentiveCostVolume",
     "BATOutput",
+    "BEVPoseSearch",
+    "BEVSearchOutput",
     "BijectiveAssociation",
     "CheckpointError",
     "FeatureOT",
@@ -102,6 +104,7 @@ __all__ = [
     "SetUpConv",
     "WindowAttention",
     "__version__",
+    "bev_structure_map",
     "create_association",
     "create_model",
     "downsample_mask",
@@ -145,6 +148,7 @@ if TYPE_CHECKING:  # what static analysis (type checkers, the API reference) see
     from . import geometry, io
     from .layers.association import ASSOCIATIONS, create_association
     from .layers.bat import AllToAllGathering, BATOutput, BijectiveAssociation
+    from .layers.bev_search import BEVPoseSearch, BEVSearchOutput, bev_structure_map
     from .layers.cost_volume import AttentiveCostVolume, FlowEmbedding3DFlow, PWCLOCostVolume
     from .layers.embedding import KernelPatchEmbedding
     from .layers.loss import RegistrationLoss, RegistrationLossOutput

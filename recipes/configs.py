@@ -76,8 +76,8 @@ class RegFormerConfig:
     coarse_pose: str = "head"
     """Where the level-3 pose comes from: ``head`` (the pose head alone, the paper) or
     ``bev_search`` (the head's rotation with its yaw corrected, and the translation, by a
-    bird's-eye-view structure-map search, :class:`lidarreg.BEVPoseSearch`; not in the paper,
-    docs/bev_search.md)."""
+    bird's-eye-view structure-map search, :class:`lidarreg.BEVPoseSearch`, plus the head's
+    translation as a learned residual; not in the paper, docs/bev_search.md)."""
     bev_cell: float = 1.0
     bev_extent: float = 40.0
     bev_max_shift: float = 16.0

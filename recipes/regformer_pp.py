@@ -146,8 +146,11 @@ class RegFormer(RegistrationModel, nn.Module):
                                              return_logits=True)
         else:
             q3, t3_, logits = self.pose_head(me, _flat(s3.feat), mask3, return_logits=True)
-        if self.coarse_search is not None:  # the head's yaw corrected, the translation searched
-            q3, t3_, _ = self.coarse_search(_flat(src_xyz), src_mask.flatten(1), _flat(tgt_xyz), tgt_mask.flatten(1), q3)
+        if self.coarse_search is not None:  # the head's yaw corrected, the translation searched;
+            # the head's own translation becomes a learned residual of the searched one
+            q3, t_search, _ = self.coarse_search(_flat(src_xyz), src_mask.flatten(1), _flat(tgt_xyz),
+                                                 tgt_mask.flatten(1), q3)
+            t3_ = t_search + t3_
         if init_pose is not None:
             q3, t3_ = (x.to(q3) for x in init_pose)
         h3, w3 = s3.mask.shape[1:]

@@ -1,0 +1,179 @@
+"""lidarreg.layers.bev_search: bird's-eye-view structure maps and the coarse yaw / translation search."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import recipes
+from lidarreg import BEVPoseSearch, bev_structure_map
+from lidarreg.geometry import matrix_to_quat, quat_identity, quat_to_matrix, rre_deg
+
+
+def _rz(deg: float) -> torch.Tensor:
+    a = math.radians(deg)
+    return torch.tensor([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+
+
+def _town(seed: int, n_boxes: int = 40, per_box: int = 600, ground: int = 20000) -> torch.Tensor:
+    """(N, 3) points of a world: flat ground at z = -1.7 and upright boxes (their walls)."""
+    rng = np.random.default_rng(seed)
+    pts = [np.c_[rng.uniform(-45, 45, (ground, 2)), np.full(ground, -1.7) + rng.normal(0, 0.02, ground)]]
+    for _ in range(n_boxes):
+        cx, cy = rng.uniform(-40, 40, 2)
+        sx, sy = rng.uniform(0.5, 6, 2)
+        h = rng.uniform(1, 8)
+        u = rng.uniform(0, 1, per_box)
+        side = rng.integers(0, 4, per_box)
+        x = np.where(side < 2, cx + (u - 0.5) * sx, cx + np.where(side == 2, -0.5, 0.5) * sx)
+        y = np.where(side < 2, cy + np.where(side == 0, -0.5, 0.5) * sy, cy + (u - 0.5) * sy)
+        pts.append(np.c_[x, y, rng.uniform(-1.7, -1.7 + h, per_box)])
+    return torch.from_numpy(np.concatenate(pts)).float()
+
+
+def _scan(world: torch.Tensor, pose: torch.Tensor, seed: int) -> torch.Tensor:
+    """The world seen from ``pose`` (sensor -> world, 4 x 4), a random subset of it."""
+    g = torch.Generator().manual_seed(seed)
+    keep = torch.rand(world.shape[0], generator=g) < 0.7
+    p = world[keep]
+    R, t = pose[:3, :3], pose[:3, 3]
+    return (p - t) @ R  # R^T (p - t)
+
+
+def _pair(seed: int, yaw: float, t: tuple[float, float]):
+    world = _town(seed)
+    Ps = torch.eye(4)
+    Pt = torch.eye(4)
+    Pt[:3, :3] = _rz(yaw)
+    Pt[0, 3], Pt[1, 3] = t
+    src, tgt = _scan(world, Ps, seed + 1), _scan(world, Pt, seed + 2)
+    T = torch.linalg.inv(Pt) @ Ps  # source -> target
+    return src, tgt, T
+
+
+def _run(search, src, tgt, q0=None):
+    ones = lambda x: torch.ones(x.shape[:2], dtype=torch.bool)  # noqa: E731
+    s, t = src[None], tgt[None]
+    q0 = quat_identity(1) if q0 is None else q0
+    return search(s, ones(s), t, ones(t), q0)
+
+
+def test_structure_map_keeps_upright_structure_and_drops_the_ground():
+    ground = torch.stack(torch.meshgrid(torch.linspace(-9.9, 9.9, 100), torch.linspace(-9.9, 9.9, 100),
+                                        indexing="ij"), -1).reshape(-1, 2)
+    ground = torch.cat([ground, torch.full((ground.shape[0], 1), -1.7)], 1)
+    pole = torch.tensor([[3.2, -4.6, z] for z in np.linspace(-1.7, 2.0, 20)], dtype=torch.float32)
+    pts = torch.cat([ground, pole])[None]
+    m = bev_structure_map(pts, torch.ones(pts.shape[:2], dtype=torch.bool), cell=1.0, extent=10.0)
+    assert m.shape == (1, 20, 20)
+    assert m.sum() == 1 and m[0, 13, 5] == 1  # x in [3, 4), y in [-5, -4)
+    # invalid points change nothing, wherever they are
+    junk = torch.cat([pts, torch.tensor([[[0.5, 0.5, -1.7], [0.5, 0.5, 30.0], [float("nan")] * 3]])], 1)
+    mask = torch.ones(junk.shape[:2], dtype=torch.bool)
+    mask[0, -3:] = False
+    assert torch.equal(bev_structure_map(junk, mask, cell=1.0, extent=10.0), m)
+
+
+@pytest.mark.parametrize("yaw,t", [(0.0, (8.0, 0.3)), (7.0, (-9.5, 1.2)), (-11.0, (4.3, -2.6))])
+def test_search_recovers_a_planar_motion(yaw, t):
+    src, tgt, T = _pair(3, yaw, t)
+    q, tt, score = _run(BEVPoseSearch(), src, tgt)
+    assert (tt[0, :2] - T[:2, 3]).norm() < 0.35
+    assert tt[0, 2] == 0
+    assert rre_deg(quat_to_matrix(q), T[None, :3, :3]) < 1.0
+    assert score[0] > 50
+
+
+def test_the_given_rotation_is_corrected_within_the_yaw_range_and_kept_beyond():
+    src, tgt, T = _pair(5, 4.0, (6.0, -1.0))
+    search = BEVPoseSearch(yaw_range_deg=9.0, yaw_step_deg=1.0)
+    for offset in (-8.0, 8.0):  # the head's yaw is off by 8 degrees: corrected
+        q0 = matrix_to_quat((_rz(offset) @ T[:3, :3])[None])
+        q, tt, _ = _run(search, src, tgt, q0)
+        assert rre_deg(quat_to_matrix(q), T[None, :3, :3]) < 0.75
+        assert (tt[0, :2] - T[:2, 3]).norm() < 0.35
+    no_yaw = BEVPoseSearch(yaw_range_deg=0.0)
+    q0 = matrix_to_quat((_rz(3.0) @ T[:3, :3])[None])
+    q, _, _ = _run(no_yaw, src, tgt, q0)
+    assert torch.allclose(q, q0, atol=1e-6)  # yaw_range 0: the given rotation as it is
+
+
+def test_both_orders_are_inverse():
+    src, tgt, T = _pair(7, 6.0, (10.0, 1.5))
+    search = BEVPoseSearch()
+    q_ab, t_ab, _ = _run(search, src, tgt)
+    q_ba, t_ba, _ = _run(search, tgt, src)
+    A = torch.eye(4)
+    A[:3, :3], A[:3, 3] = quat_to_matrix(q_ab)[0], t_ab[0]
+    B = torch.eye(4)
+    B[:3, :3], B[:3, 3] = quat_to_matrix(q_ba)[0], t_ba[0]
+    I = A @ B
+    assert (I[:2, 3]).norm() < 0.5 and rre_deg(I[None, :3, :3], torch.eye(3)[None]) < 1.5
+
+
+def test_gradient_reaches_the_given_rotation_not_the_search():
+    src, tgt, _ = _pair(9, 3.0, (5.0, 0.0))
+    q0 = quat_identity(1).requires_grad_(True)
+    q, t, _ = _run(BEVPoseSearch(), src, tgt, q0)
+    assert not t.requires_grad
+    (q * torch.tensor([[0.1, 0.2, -0.3, 0.4]])).sum().backward()
+    assert q0.grad is not None and q0.grad.abs().sum() > 0
+
+
+def test_a_batch_is_its_pairs():
+    pairs = [_pair(11, 5.0, (7.0, 0.5)), _pair(12, -4.0, (-6.0, 1.0))]
+    n = min(p[0].shape[0] for p in pairs), min(p[1].shape[0] for p in pairs)
+    src = torch.stack([p[0][:n[0]] for p in pairs])
+    tgt = torch.stack([p[1][:n[1]] for p in pairs])
+    search = BEVPoseSearch()
+    ones = lambda x: torch.ones(x.shape[:2], dtype=torch.bool)  # noqa: E731
+    q, t, s = search(src, ones(src), tgt, ones(tgt), quat_identity(2))
+    for b in range(2):
+        qb, tb, sb = search(src[b:b + 1], ones(src[b:b + 1]), tgt[b:b + 1], ones(tgt[b:b + 1]), quat_identity(1))
+        assert torch.allclose(q[b], qb[0], atol=1e-6) and torch.allclose(t[b], tb[0], atol=1e-5) and s[b] == sb[0]
+
+
+def test_bad_input_is_named():
+    search = BEVPoseSearch()
+    x = torch.zeros(1, 10, 3)
+    m = torch.ones(1, 10, dtype=torch.bool)
+    with pytest.raises(ValueError, match="src_xyz"):
+        search(torch.zeros(1, 10, 2), m, x, m, quat_identity(1))
+    with pytest.raises(TypeError, match="tgt_mask"):
+        search(x, m, x, m.float(), quat_identity(1))
+    with pytest.raises(ValueError, match="q must be"):
+        search(x, m, x, m, quat_identity(2))
+    with pytest.raises(ValueError, match="cell"):
+        BEVPoseSearch(cell=0.0)
+
+
+def test_recipe_variant_uses_the_search_for_the_coarse_pose():
+    model = recipes.create_model("regformer_pp_kitti_bev")
+    assert model.config.coarse_pose == "bev_search" and isinstance(model.coarse_search, BEVPoseSearch)
+    assert recipes.create_model("regformer_pp_kitti").coarse_search is None
+    with pytest.raises(ValueError, match="coarse_pose"):
+        recipes.RegFormerConfig(coarse_pose="icp")
+
+
+@pytest.mark.filterwarnings("ignore:RangeProjection")
+def test_the_network_starts_its_refinement_from_the_search():
+    torch.manual_seed(0)
+    model = recipes.create_model("regformer_pp_kitti_bev").eval()
+    src, tgt, T = _pair(13, 5.0, (8.0, -0.5))
+    seen = {}
+    model.coarse_search.register_forward_hook(lambda m, args, out: seen.setdefault("out", out))
+    with torch.no_grad():
+        out = model([src], [tgt])
+    q3, t3 = out.poses[-1]
+    assert torch.equal(q3, seen["out"].q) and torch.equal(t3, seen["out"].t)
+    # from the projected range images the search still finds the motion (untrained head, any yaw)
+    assert (t3[0, :2] - T[:2, 3]).norm() < 0.5
+    assert rre_deg(quat_to_matrix(q3), T[None, :3, :3]) < 3.0
+    # a given initial pose still replaces it (the injection diagnostic)
+    with torch.no_grad():
+        q_gt = matrix_to_quat(T[None, :3, :3])
+        inj = model([src], [tgt], init_pose=(q_gt, T[None, :3, 3]))
+    assert torch.allclose(inj.poses[-1][1], T[None, :3, 3])
