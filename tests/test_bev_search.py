@@ -163,14 +163,18 @@ def test_the_network_starts_its_refinement_from_the_search():
     torch.manual_seed(0)
     model = recipes.create_model("regformer_pp_kitti_bev").eval()
     src, tgt, T = _pair(13, 5.0, (8.0, -0.5))
+    with torch.no_grad():  # the head's translation is a residual: make it a known one
+        model.pose_head.fc_t.weight.zero_()
+        model.pose_head.fc_t.bias.copy_(torch.tensor([0.0, 0.0, 0.25]))
     seen = {}
     model.coarse_search.register_forward_hook(lambda m, args, out: seen.setdefault("out", out))
     with torch.no_grad():
         out = model([src], [tgt])
     q3, t3 = out.poses[-1]
-    assert torch.equal(q3, seen["out"].q) and torch.equal(t3, seen["out"].t)
+    assert torch.equal(q3, seen["out"].q)
+    assert torch.allclose(t3, seen["out"].t + torch.tensor([0.0, 0.0, 0.25]), atol=1e-6)
     # from the projected range images the search still finds the motion (untrained head, any yaw)
-    assert (t3[0, :2] - T[:2, 3]).norm() < 0.5
+    assert (t3[0, :2] - T[:2, 3]).norm() < 0.5 and seen["out"].t[0, 2] == 0
     assert rre_deg(quat_to_matrix(q3), T[None, :3, :3]) < 3.0
     # a given initial pose still replaces it (the injection diagnostic)
     with torch.no_grad():

@@ -146,10 +146,11 @@ class BEVPoseSearch(nn.Module):
         k = (b_idx[:, None] * Y + torch.arange(Y, device=smap.device)[None]).expand_as(ri)
         rotated = torch.zeros(B * Y * G * G, device=smap.device)
         rotated[(k * G * G + ri * G + rj)[inside]] = 1.0
-        # correlate every rotated source map with its target map over the shifts (one grouped conv)
-        target = F.pad(tmap[None], (S, S, S, S))  # (1, B, G + 2S, G + 2S)
-        score = F.conv2d(target, rotated.view(B * Y, 1, G, G), groups=B)[0]  # (B * Y, 2S + 1, 2S + 1)
-        score = score.view(B, Y, 2 * S + 1, 2 * S + 1)
+        # correlate every rotated source map with its target map over the shifts, one pair at a
+        # time (a grouped convolution takes a slow path on the CPU: 220x slower for two pairs)
+        target = F.pad(tmap[:, None], (S, S, S, S))  # (B, 1, G + 2S, G + 2S)
+        kernels = rotated.view(B, Y, 1, G, G)
+        score = torch.stack([F.conv2d(target[b:b + 1], kernels[b])[0] for b in range(B)])  # (B, Y, 2S+1, 2S+1)
         flat = score.flatten(1)
         best, arg = flat.max(1)
         yi, rem = arg // ((2 * S + 1) ** 2), arg % ((2 * S + 1) ** 2)
