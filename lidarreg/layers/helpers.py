@@ -19,6 +19,7 @@ from lidarreg_ops import knn_points
 __all__ = [
     "flatten_image",
     "flatten_pixels",
+    "SharedMLP",
     "make_mlp",
     "masked_knn",
     "masked_softmax",
@@ -47,8 +48,24 @@ def masked_softmax(logits: Tensor, valid: Tensor, dim: int) -> Tensor:
     return e / torch.where(s > 0, s, torch.ones_like(s))
 
 
+class SharedMLP(nn.Sequential):
+    """``Linear`` + ``LeakyReLU`` layers applied to the last dimension of a (..., C) tensor.
+
+    The input is flattened to (n, C) first, so that the in-place activations act on the
+    matrix products' own outputs: on an N-d view of them autograd would record a
+    copy-slices node per activation that copies the whole tensor again in the backward
+    (30 % of an MLP's forward + backward on the refiner's (B, h, w, k, C) neighbourhoods).
+    A ``nn.Sequential``: its layers, parameters and state-dict keys are those of one.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:  # noqa: D102
+        lead = x.shape[:-1]
+        y = super().forward(x.reshape(-1, x.shape[-1]))
+        return y.view(*lead, y.shape[-1])
+
+
 def make_mlp(in_channels: int, widths: Sequence[int], *, last_activation: bool = True,
-             negative_slope: float = 0.1) -> nn.Sequential:
+             negative_slope: float = 0.1) -> SharedMLP:
     """Shared (per-point) MLP: ``Linear`` + ``LeakyReLU`` per layer, on channels-last tensors.
 
     No normalisation layer: batch statistics over padded range images would mix in the
@@ -66,7 +83,7 @@ def make_mlp(in_channels: int, widths: Sequence[int], *, last_activation: bool =
         if last_activation or i < len(widths) - 1:
             layers.append(nn.LeakyReLU(negative_slope, inplace=True))
         c = w
-    return nn.Sequential(*layers)
+    return SharedMLP(*layers)
 
 
 def zero_invalid(x: Tensor, mask: Tensor) -> Tensor:
