@@ -9,8 +9,8 @@ mounting height and the road's slope) drops out -- and finds the yaw ``psi`` and
 
     score(psi, s) = sum_cells  S_psi(u) * T(u + s),     (psi*, s*) = argmax score
 
-where ``S_psi`` is the source map rotated by ``psi``; the shift gets a sub-cell parabolic
-refinement. The yaw is searched around the yaw of a given rotation (the pose head's), so the
+where ``S_psi`` is the source map rotated by ``psi``; the shift and the yaw get a parabolic
+refinement through the peak's neighbours (below a cell, below a yaw step). The yaw is searched around the yaw of a given rotation (the pose head's), so the
 head's roll and pitch are kept and its yaw is corrected by at most ``yaw_range_deg``. The
 result is a coarse pose (within about a cell and a yaw step) for a learned refiner; the layer
 has no parameters and no gradient flows through the search (the rotation keeps the gradient
@@ -155,13 +155,16 @@ class BEVPoseSearch(nn.Module):
         best, arg = flat.max(1)
         yi, rem = arg // ((2 * S + 1) ** 2), arg % ((2 * S + 1) ** 2)
         si, sj = rem // (2 * S + 1), rem % (2 * S + 1)
-        sub = score[torch.arange(B, device=score.device), yi]  # (B, 2S + 1, 2S + 1)
+        b = torch.arange(B, device=score.device)
+        sub = score[b, yi]  # (B, 2S + 1, 2S + 1)
         di = _parabolic(sub, si, sj, 1)
         dj = _parabolic(sub, si, sj, 2)
+        dy = _parabolic(score[b, :, si, sj][:, :, None], yi, torch.zeros_like(yi), 1)  # yaw, in steps
         t = torch.zeros(B, 3, device=score.device)
         t[:, 0] = (si.float() - S + di) * c
         t[:, 1] = (sj.float() - S + dj) * c
-        return self.yaw_offsets[yi], t, best
+        step = self.yaw_offsets[1] - self.yaw_offsets[0] if Y > 1 else self.yaw_offsets.new_zeros(())
+        return self.yaw_offsets[yi] + dy * step, t, best
 
     def forward(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
                 q: Tensor) -> BEVSearchOutput:
@@ -180,8 +183,8 @@ class BEVPoseSearch(nn.Module):
 
 
 def _parabolic(score: Tensor, si: Tensor, sj: Tensor, dim: int) -> Tensor:
-    """Sub-cell offset (in [-0.5, 0.5]) of the peak at (si, sj) of (B, n, n) scores along dim 1 or 2."""
-    n = score.shape[-1]
+    """Sub-cell offset (in [-0.5, 0.5]) of the peak at (si, sj) of (B, n1, n2) scores along dim 1 or 2."""
+    n = score.shape[dim]
     b = torch.arange(score.shape[0], device=score.device)
     centre = si if dim == 1 else sj
     lo, hi = (centre - 1).clamp(0, n - 1), (centre + 1).clamp(0, n - 1)
