@@ -99,7 +99,7 @@ class BEVPoseSearch(nn.Module):
     """
 
     def __init__(self, cell: float = 1.0, extent: float = 40.0, max_shift: float = 16.0,
-                 yaw_range_deg: float = 15.0, yaw_step_deg: float = 1.5, min_height: float = 0.3) -> None:
+                 yaw_range_deg: float = 45.0, yaw_step_deg: float = 1.5, min_height: float = 0.3) -> None:
         super().__init__()
         if cell <= 0 or extent <= 0 or max_shift < 0 or yaw_range_deg < 0 or yaw_step_deg <= 0:
             raise ValueError(f"BEVPoseSearch: cell, extent, yaw_step_deg must be positive and max_shift, "
