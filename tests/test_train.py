@@ -153,10 +153,10 @@ def test_example_configs_load():
         assert cfg.model.regformer_config() is not None
     sim = load_config(ROOT / "configs" / "regformer_pp_kitti_sim.yaml")
     assert (sim.model.name, sim.data.source, sim.data.simulator.sensor) == (
-        "regformer_pp_kitti_kabsch", "simulator", "hdl64")
+        "regformer_pp_kitti_bev", "simulator", "hdl64")
     assert sim.data.augment.enabled and sim.data.augment.swap == 0.5  # both directions
-    # the curriculum ends at the 10-frame protocol's range; validation on held-out drives
-    assert sim.schedule.stages[0].frame_gap[1] < 10 <= sim.schedule.stages[-1].frame_gap[1]
+    # the gaps cover the 10-frame protocol's range from consecutive frames on; validation on held-out drives
+    assert sim.schedule.stages[0].frame_gap[0] == 1 and 10 <= sim.schedule.stages[-1].frame_gap[1]
     assert sim.validation.every > 0 and sim.data.simulator.seed not in sim.validation.seeds
     assert not set(sim.validation.seeds) & {1000, 1001, 1002, 1003, 1004}  # the demo's and the card's drives
     # the loss weights of the reference code: the coarsest level 1.6, the finest 0.2
