@@ -28,19 +28,17 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data" / "kitti_hdl64_6frames"
+from _common import ROOT, kitti_scan
 
 
 def child(args: argparse.Namespace) -> None:
     """Time training steps of the ``lidarreg`` / ``recipes`` found first on sys.path."""
-    import numpy as np
     import torch
 
     torch.set_num_threads(args.threads)
     import recipes
 
-    scans = [np.fromfile(DATA / f"{i:06d}.bin", dtype=np.float32).reshape(-1, 4) for i in range(args.batch + 1)]
+    scans = [kitti_scan(i) for i in range(args.batch + 1)]
     src = [torch.from_numpy(scans[i + 1][:, :3].copy()) for i in range(args.batch)]
     tgt = [torch.from_numpy(scans[0][:, :3].copy()) for _ in range(args.batch)]
     T = torch.eye(4).expand(args.batch, 4, 4).clone()  # the timing does not depend on the target pose
@@ -89,8 +87,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.child:
         return child(args)
-    if not (DATA / "000000.bin").exists():
-        raise SystemExit(f"benchmark data not found: {DATA} (the shared data folder sits beside the project root)")
+    kitti_scan(0)  # exits with a clear message when the data is missing
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp) / "baseline"
         base.mkdir()

@@ -23,6 +23,7 @@ This is not in the paper: RegFormer++ regresses the coarse translation from pool
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -67,17 +68,15 @@ def bev_structure_map(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, extent: f
     return ((hi - lo) > min_height).float().view(B, G, G)
 
 
-class BEVSearchOutput(tuple):
+class BEVSearchOutput(NamedTuple):
     """``(q, t, score)``: the searched pose and the best score of each pair."""
 
-    __slots__ = ()
-
-    def __new__(cls, q: Tensor, t: Tensor, score: Tensor):  # noqa: D102
-        return super().__new__(cls, (q, t, score))
-
-    q = property(lambda self: self[0], doc="(B, 4) rotation (w, x, y, z): the given one with its yaw corrected.")
-    t = property(lambda self: self[1], doc="(B, 3) translation (z = 0), no gradient.")
-    score = property(lambda self: self[2], doc="(B,) overlap of the best placement (structure cells).")
+    q: Tensor
+    """(B, 4) rotation (w, x, y, z): the given one with its yaw corrected."""
+    t: Tensor
+    """(B, 3) translation (z = 0), no gradient."""
+    score: Tensor
+    """(B,) overlap of the best placement (structure cells)."""
 
 
 class BEVPoseSearch(nn.Module):
