@@ -750,3 +750,14 @@ def test_validation_scores_and_keeps_the_best(tmp_path):
     assert best["step"] in (0, 1, 2) and recipes.load_model(tmp_path / "run" / "best.safetensors") is not None
     with pytest.raises(ConfigError, match="must not contain the training seed"):
         TrainConfig.from_dict({"validation": {"every": 5, "seeds": [0, 1]}})
+
+
+def test_best_key_weighs_rotation_and_translation():
+    from lidarreg.train.validation import best_key, is_better
+
+    a = {"rr": 1.0, "rte_mean_all": 0.18, "rre_mean_all": 0.96}
+    b = {"rr": 1.0, "rte_mean_all": 0.17, "rre_mean_all": 1.40}  # better RTE, much worse RRE
+    assert is_better(a, b) and not is_better(b, a)
+    assert best_key(a)[1] == pytest.approx(-(0.18 / 2 + 0.96 / 5))
+    assert is_better({"rr": 0.9, "rte_mean_all": 5.0, "rre_mean_all": 9.0}, {"rr": 0.8, "rte_mean_all": 0.1, "rre_mean_all": 0.1})
+    assert is_better(a, None) and best_key({"rr": None})[1] == float("-inf")

@@ -268,7 +268,7 @@ class ValidationConfig:
     Every ``every`` steps the model registers ``pairs_per_seed`` pairs ``gap`` frames apart of each
     drive in ``seeds`` (both directions with ``both_directions``); RR, RTE, RRE per level, the
     translation diagnostic and the true-pose injection test go to ``metrics.jsonl`` and
-    TensorBoard, and the best model (by RR, then mean RTE) to ``<dir>/best.safetensors``.
+    TensorBoard, and the best model (by RR, then the mean of RTE / 2 m + RRE / 5 deg) to ``<dir>/best.safetensors``.
     """
 
     every: int = 0

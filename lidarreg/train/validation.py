@@ -179,8 +179,13 @@ class Validator:
 
 
 def best_key(metrics: dict[str, Any]) -> tuple[float, float]:
-    """Ordering of validation results: higher RR first, then lower mean RTE over all pairs."""
-    return (float(metrics.get("rr") or 0.0), -float(metrics.get("rte_mean_all") or float("inf")))
+    """Ordering of validation results: higher RR first, then the lower mean error over all pairs,
+    ``rte_mean_all / 2 m + rre_mean_all / 5 deg`` (each error in units of its RR threshold, so
+    that a checkpoint which trades rotation for translation does not win on RTE alone)."""
+    rte = metrics.get("rte_mean_all")
+    rre = metrics.get("rre_mean_all")
+    err = float("inf") if rte is None or rre is None else rte / RR_MAX_RTE_M + rre / RR_MAX_RRE_DEG
+    return (float(metrics.get("rr") or 0.0), -err)
 
 
 def is_better(new: dict[str, Any], old: dict[str, Any] | None) -> bool:
