@@ -10,8 +10,11 @@ mounting height and the road's slope) drops out -- and finds the yaw ``psi`` and
     score(psi, s) = sum_cells  S_psi(u) * T(u + s),     (psi*, s*) = argmax score
 
 where ``S_psi`` is the source map rotated by ``psi``; the shift and the yaw get a parabolic
-refinement through the peak's neighbours (below a cell, below a yaw step). The yaw is searched around the yaw of a given rotation (the pose head's), so the
-head's roll and pitch are kept and its yaw is corrected by at most ``yaw_range_deg``. The
+refinement through the peak's neighbours (below a cell, below a yaw step). The yaw is
+searched around the yaw of a given rotation (the pose head's), whose roll and pitch are kept:
+within ``yaw_range_deg`` of it, or over the whole circle (``yaw_range_deg >= 180``, the
+default), where the given yaw no longer matters and a scan pair is registered whatever its
+relative heading (a turn, a loop, scans taken in opposite directions). The
 result is a coarse pose (within about a cell and a yaw step) for a learned refiner; the layer
 has no parameters and no gradient flows through the search (the rotation keeps the gradient
 of the rotation it was given).
@@ -87,7 +90,7 @@ class BEVPoseSearch(nn.Module):
         extent: half side of the maps (m); points farther out in x or y are not used.
         max_shift: the translation is searched in ``[-max_shift, max_shift]`` in x and y (m).
         yaw_range_deg: the yaw is searched within this many degrees of the given rotation's yaw
-            (0: the given yaw is kept).
+            (0: the given yaw is kept; 180 or more: every yaw of the circle, once).
         yaw_step_deg: spacing of the yaw candidates (degrees).
         min_height: vertical span that makes a cell structure (m), see :func:`bev_structure_map`.
 
@@ -98,7 +101,7 @@ class BEVPoseSearch(nn.Module):
     """
 
     def __init__(self, cell: float = 1.0, extent: float = 40.0, max_shift: float = 16.0,
-                 yaw_range_deg: float = 45.0, yaw_step_deg: float = 1.5, min_height: float = 0.3) -> None:
+                 yaw_range_deg: float = 180.0, yaw_step_deg: float = 1.5, min_height: float = 0.3) -> None:
         super().__init__()
         if cell <= 0 or extent <= 0 or max_shift < 0 or yaw_range_deg < 0 or yaw_step_deg <= 0:
             raise ValueError(f"BEVPoseSearch: cell, extent, yaw_step_deg must be positive and max_shift, "
@@ -106,9 +109,14 @@ class BEVPoseSearch(nn.Module):
                              f"max_shift={max_shift}, yaw_range_deg={yaw_range_deg}, yaw_step_deg={yaw_step_deg}")
         self.cell, self.extent, self.min_height = float(cell), float(extent), float(min_height)
         self.shift_cells = int(math.ceil(max_shift / cell))
-        n = int(math.floor(yaw_range_deg / yaw_step_deg + 1e-9))
-        self.register_buffer("yaw_offsets", torch.arange(-n, n + 1, dtype=torch.float32) * math.radians(yaw_step_deg),
-                             persistent=False)
+        self.full_circle = yaw_range_deg >= 180.0
+        if self.full_circle:  # every yaw once, [-180, 180) in equal steps close to yaw_step_deg
+            n_full = max(int(math.ceil(360.0 / yaw_step_deg - 1e-9)), 1)
+            offsets = (torch.arange(n_full, dtype=torch.float64) * (2 * math.pi / n_full) - math.pi).float()
+        else:
+            n = int(math.floor(yaw_range_deg / yaw_step_deg + 1e-9))
+            offsets = torch.arange(-n, n + 1, dtype=torch.float32) * math.radians(yaw_step_deg)
+        self.register_buffer("yaw_offsets", offsets, persistent=False)
 
     def extra_repr(self) -> str:
         return (f"cell={self.cell}, extent={self.extent}, max_shift={self.shift_cells * self.cell}, "
@@ -158,7 +166,8 @@ class BEVPoseSearch(nn.Module):
         sub = score[b, yi]  # (B, 2S + 1, 2S + 1)
         di = _parabolic(sub, si, sj, 1)
         dj = _parabolic(sub, si, sj, 2)
-        dy = _parabolic(score[b, :, si, sj][:, :, None], yi, torch.zeros_like(yi), 1)  # yaw, in steps
+        dy = _parabolic(score[b, :, si, sj][:, :, None], yi, torch.zeros_like(yi), 1,
+                        circular=self.full_circle)  # yaw, in steps
         t = torch.zeros(B, 3, device=score.device)
         t[:, 0] = (si.float() - S + di) * c
         t[:, 1] = (sj.float() - S + dj) * c
@@ -181,18 +190,22 @@ class BEVPoseSearch(nn.Module):
         return BEVSearchOutput(quat_mul(q_yaw, q), t.to(q.dtype), score)
 
 
-def _parabolic(score: Tensor, si: Tensor, sj: Tensor, dim: int) -> Tensor:
-    """Sub-cell offset (in [-0.5, 0.5]) of the peak at (si, sj) of (B, n1, n2) scores along dim 1 or 2."""
+def _parabolic(score: Tensor, si: Tensor, sj: Tensor, dim: int, circular: bool = False) -> Tensor:
+    """Sub-cell offset (in [-0.5, 0.5]) of the peak at (si, sj) of (B, n1, n2) scores along dim 1 or 2
+    (``circular``: the first and the last entry of that dimension are neighbours)."""
     n = score.shape[dim]
     b = torch.arange(score.shape[0], device=score.device)
     centre = si if dim == 1 else sj
-    lo, hi = (centre - 1).clamp(0, n - 1), (centre + 1).clamp(0, n - 1)
+    if circular:
+        lo, hi = (centre - 1) % n, (centre + 1) % n
+    else:
+        lo, hi = (centre - 1).clamp(0, n - 1), (centre + 1).clamp(0, n - 1)
     if dim == 1:
         f0, fm, fp = score[b, si, sj], score[b, lo, sj], score[b, hi, sj]
     else:
         f0, fm, fp = score[b, si, sj], score[b, si, lo], score[b, si, hi]
     den = fm - 2 * f0 + fp
     off = torch.where(den < 0, 0.5 * (fm - fp) / den.where(den < 0, torch.ones_like(den)), torch.zeros_like(den))
-    edge = (centre == 0) | (centre == n - 1)
+    edge = torch.zeros_like(centre, dtype=torch.bool) if circular and n > 2 else (centre == 0) | (centre == n - 1)
     return off.clamp(-0.5, 0.5).masked_fill(edge, 0.0)
 
