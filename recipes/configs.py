@@ -85,6 +85,9 @@ class RegFormerConfig:
     """Yaw searched within this of the head's (180: the whole circle, the head's yaw is not used)."""
     bev_yaw_step_deg: float = 1.5
     bev_min_height: float = 0.3
+    bev_tilt: str = "ground"
+    """Roll, pitch and height of the search's pose: ``ground`` (from the two scans' ground planes)
+    or ``given`` (the head's roll and pitch, zero height)."""
     head_mlp: tuple[int, ...] = (128, 64)
     refine_windows: tuple[tuple[int, int], ...] = ((11, 41), (7, 25), (5, 15))
     refine_k_target: tuple[int, ...] = (10, 6, 6)
@@ -119,6 +122,8 @@ class RegFormerConfig:
             raise ValueError(f"pose_head must be 'regression' or 'procrustes', got {self.pose_head!r}")
         if self.coarse_pose not in ("head", "bev_search"):
             raise ValueError(f"coarse_pose must be 'head' or 'bev_search', got {self.coarse_pose!r}")
+        if self.bev_tilt not in ("ground", "given"):
+            raise ValueError(f"bev_tilt must be 'ground' or 'given', got {self.bev_tilt!r}")
         if self.rows not in (None, "elevation", "ring"):
             raise ValueError(f"rows must be None, 'elevation' or 'ring', got {self.rows!r}")
 

@@ -66,7 +66,7 @@ class RegFormer(RegistrationModel, nn.Module):
         self.coarse_search = (
             BEVPoseSearch(cell=c.bev_cell, extent=c.bev_extent, max_shift=c.bev_max_shift,
                           yaw_range_deg=c.bev_yaw_range_deg, yaw_step_deg=c.bev_yaw_step_deg,
-                          min_height=c.bev_min_height)
+                          min_height=c.bev_min_height, tilt=c.bev_tilt)
             if c.coarse_pose == "bev_search" else None
         )
         self.refiner = PWCPoseRefiner(

@@ -82,20 +82,20 @@ def test_search_recovers_a_planar_motion(yaw, t):
     src, tgt, T = _pair(3, yaw, t)
     q, tt, score = _run(BEVPoseSearch(), src, tgt)
     assert (tt[0, :2] - T[:2, 3]).norm() < 0.35
-    assert tt[0, 2] == 0
+    assert tt[0, 2].abs() < 0.02  # both scans see the same ground
     assert rre_deg(quat_to_matrix(q), T[None, :3, :3]) < 1.0
     assert score[0] > 50
 
 
 def test_the_given_rotation_is_corrected_within_the_yaw_range_and_kept_beyond():
     src, tgt, T = _pair(5, 4.0, (6.0, -1.0))
-    search = BEVPoseSearch(yaw_range_deg=9.0, yaw_step_deg=1.0)
+    search = BEVPoseSearch(yaw_range_deg=9.0, yaw_step_deg=1.0, tilt="given")
     for offset in (-8.0, 8.0):  # the head's yaw is off by 8 degrees: corrected
         q0 = matrix_to_quat((_rz(offset) @ T[:3, :3])[None])
         q, tt, _ = _run(search, src, tgt, q0)
         assert rre_deg(quat_to_matrix(q), T[None, :3, :3]) < 0.75
         assert (tt[0, :2] - T[:2, 3]).norm() < 0.35
-    no_yaw = BEVPoseSearch(yaw_range_deg=0.0)
+    no_yaw = BEVPoseSearch(yaw_range_deg=0.0, tilt="given")
     q0 = matrix_to_quat((_rz(3.0) @ T[:3, :3])[None])
     q, _, _ = _run(no_yaw, src, tgt, q0)
     assert torch.allclose(q, q0, atol=1e-6)  # yaw_range 0: the given rotation as it is
@@ -117,10 +117,58 @@ def test_both_orders_are_inverse():
 def test_gradient_reaches_the_given_rotation_not_the_search():
     src, tgt, _ = _pair(9, 3.0, (5.0, 0.0))
     q0 = quat_identity(1).requires_grad_(True)
-    q, t, _ = _run(BEVPoseSearch(), src, tgt, q0)
+    q, t, _ = _run(BEVPoseSearch(tilt="given"), src, tgt, q0)
     assert not t.requires_grad
     (q * torch.tensor([[0.1, 0.2, -0.3, 0.4]])).sum().backward()
     assert q0.grad is not None and q0.grad.abs().sum() > 0
+    # levelled by the ground, the rotation is the search's alone
+    q0.grad = None
+    q, t, _ = _run(BEVPoseSearch(), src, tgt, q0)
+    (q * torch.tensor([[0.1, 0.2, -0.3, 0.4]])).sum().backward()
+    assert not t.requires_grad and (q0.grad is None or q0.grad.abs().sum() == 0)
+
+
+def _tilted_pair(seed: int, yaw: float, t: tuple[float, float, float], roll: float, pitch: float):
+    """A pair whose target sensor is also rolled / pitched (degrees) and raised by t[2]."""
+    world = _town(seed)
+    a, b = math.radians(roll), math.radians(pitch)
+    Rx = torch.tensor([[1.0, 0.0, 0.0], [0.0, math.cos(a), -math.sin(a)], [0.0, math.sin(a), math.cos(a)]])
+    Ry = torch.tensor([[math.cos(b), 0.0, math.sin(b)], [0.0, 1.0, 0.0], [-math.sin(b), 0.0, math.cos(b)]])
+    Pt = torch.eye(4)
+    Pt[:3, :3] = _rz(yaw) @ Ry @ Rx
+    Pt[:3, 3] = torch.tensor(t)
+    src, tgt = _scan(world, torch.eye(4), seed + 1), _scan(world, Pt, seed + 2)
+    return src, tgt, torch.linalg.inv(Pt)
+
+
+def test_roll_pitch_and_height_come_from_the_ground_planes():
+    src, tgt, T = _tilted_pair(17, -25.0, (6.0, 2.0, 0.3), 1.5, -2.0)
+    q, tt, _ = _run(BEVPoseSearch(), src, tgt)
+    R = quat_to_matrix(q)
+    assert rre_deg(R, T[None, :3, :3]) < 0.5  # the yaw to its step, the tilt to a few hundredths
+    assert (tt[0] - T[:3, 3]).norm() < 0.35
+    assert (tt[0, 2] - T[2, 3]).abs() < 0.03
+    # the tilt part alone: the levelled relative rotation has no roll / pitch left
+    z = (R[0].T @ T[:3, :3])[:, 2]
+    assert math.degrees(math.acos(min(float(z[2]), 1.0))) < 0.1
+    # without the ground the given (identity) tilt is kept: off by the 2.5 degree tilt
+    qg, _, _ = _run(BEVPoseSearch(tilt="given"), src, tgt)
+    assert rre_deg(quat_to_matrix(qg), T[None, :3, :3]) > 2.0
+    with pytest.raises(ValueError, match="tilt"):
+        BEVPoseSearch(tilt="imu")
+
+
+def test_a_scan_without_ground_keeps_the_given_tilt():
+    src, tgt, _ = _pair(19, 4.0, (5.0, 1.0))
+    far = lambda p: p[p[:, :2].norm(dim=1) > 20.0]  # noqa: E731  (the ground is fitted within 20 m)
+    src, tgt = far(src), far(tgt)
+    from lidarreg.layers.ground import ground_plane
+
+    assert not ground_plane(src[None], torch.ones(1, src.shape[0], dtype=torch.bool)).valid.any()
+    q0 = matrix_to_quat(_rz(2.0)[None] @ torch.tensor([[[1.0, 0, 0], [0, 0.9998, -0.0175], [0, 0.0175, 0.9998]]]))
+    q_ground, t_ground, _ = _run(BEVPoseSearch(), src, tgt, q0)
+    q_given, t_given, _ = _run(BEVPoseSearch(tilt="given"), src, tgt, q0)
+    assert torch.allclose(q_ground, q_given) and torch.allclose(t_ground, t_given)
 
 
 def test_a_batch_is_its_pairs():
@@ -174,7 +222,7 @@ def test_the_network_starts_its_refinement_from_the_search():
     assert torch.equal(q3, seen["out"].q)
     assert torch.allclose(t3, seen["out"].t + torch.tensor([0.0, 0.0, 0.25]), atol=1e-6)
     # from the projected range images the search still finds the motion (untrained head, any yaw)
-    assert (t3[0, :2] - T[:2, 3]).norm() < 0.5 and seen["out"].t[0, 2] == 0
+    assert (t3[0, :2] - T[:2, 3]).norm() < 0.5 and seen["out"].t[0, 2].abs() < 0.02
     assert rre_deg(quat_to_matrix(q3), T[None, :3, :3]) < 3.0
     # a given initial pose still replaces it (the injection diagnostic)
     with torch.no_grad():

@@ -10,14 +10,20 @@ mounting height and the road's slope) drops out -- and finds the yaw ``psi`` and
     score(psi, s) = sum_cells  S_psi(u) * T(u + s),     (psi*, s*) = argmax score
 
 where ``S_psi`` is the source map rotated by ``psi``; the shift and the yaw get a parabolic
-refinement through the peak's neighbours (below a cell, below a yaw step). The yaw is
-searched around the yaw of a given rotation (the pose head's), whose roll and pitch are kept:
+refinement through the peak's neighbours (below a cell, below a yaw step).
+
+Before the maps are drawn, both scans are levelled (``tilt="ground"``, the default): each by
+the rotation that makes its ground plane horizontal (:func:`lidarreg.layers.ground.ground_plane`),
+so that the relative roll and pitch, and the height, come from the two ground planes, and
+the search in the levelled frames gives the rest. A pair in which a scan has no ground to fit
+(too few cells), and every pair with ``tilt="given"``, keeps the roll and pitch of a given
+rotation (the pose head's) instead. The yaw is searched around the given rotation's yaw:
 within ``yaw_range_deg`` of it, or over the whole circle (``yaw_range_deg >= 180``, the
 default), where the given yaw no longer matters and a scan pair is registered whatever its
 relative heading (a turn, a loop, scans taken in opposite directions). The
 result is a coarse pose (within about a cell and a yaw step) for a learned refiner; the layer
-has no parameters and no gradient flows through the search (the rotation keeps the gradient
-of the rotation it was given).
+has no parameters and no gradient flows through the search (with the given tilt, the rotation
+keeps the gradient of the rotation it was given).
 
 This is not in the paper: RegFormer++ regresses the coarse translation from pooled features
 (Sec. 3.7). ``docs/bev_search.md`` says why the toolkit offers this instead, and what it costs.
@@ -32,8 +38,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..geometry import quat_mul, quat_to_matrix
+from ..geometry import matrix_to_quat, quat_mul, quat_to_matrix
 from .checks import check_mask, check_tensor
+from .ground import ground_plane, level_rotation
 
 __all__ = ["BEVPoseSearch", "BEVSearchOutput", "bev_structure_map"]
 
@@ -75,9 +82,10 @@ class BEVSearchOutput(NamedTuple):
     """``(q, t, score)``: the searched pose and the best score of each pair."""
 
     q: Tensor
-    """(B, 4) rotation (w, x, y, z): the given one with its yaw corrected."""
+    """(B, 4) rotation (w, x, y, z): from the ground planes and the searched yaw, or (given tilt)
+    the given rotation with its yaw corrected."""
     t: Tensor
-    """(B, 3) translation (z = 0), no gradient."""
+    """(B, 3) translation, no gradient (given tilt: z = 0)."""
     score: Tensor
     """(B,) overlap of the best placement (structure cells)."""
 
@@ -93,16 +101,24 @@ class BEVPoseSearch(nn.Module):
             (0: the given yaw is kept; 180 or more: every yaw of the circle, once).
         yaw_step_deg: spacing of the yaw candidates (degrees).
         min_height: vertical span that makes a cell structure (m), see :func:`bev_structure_map`.
+        tilt: ``"ground"`` (level both scans by their ground planes) or ``"given"`` (keep the
+            roll and pitch of the given rotation).
 
     ``forward(src_xyz (B, N, 3), src_mask (B, N), tgt_xyz (B, M, 3), tgt_mask (B, M), q (B, 4))``
     returns a :class:`BEVSearchOutput` ``(q (B, 4), t (B, 3), score (B,))`` such that
-    ``R(q) @ source + t ~ target``; ``q`` is ``q_yaw * q_given`` with the searched yaw
+    ``R(q) @ source + t ~ target``. With the ground tilt ``R = L_t^T Rz(psi) L_s`` and
+    ``t = L_t^T (s_x, s_y, h_t - h_s)``, ``L`` the levelling rotations and ``h`` the ground
+    heights (a constant); with the given tilt ``q = q_yaw * q_given`` with the searched yaw
     correction ``q_yaw`` (a constant), so the gradient reaches the given rotation.
     """
 
     def __init__(self, cell: float = 1.0, extent: float = 40.0, max_shift: float = 16.0,
-                 yaw_range_deg: float = 180.0, yaw_step_deg: float = 1.5, min_height: float = 0.3) -> None:
+                 yaw_range_deg: float = 180.0, yaw_step_deg: float = 1.5, min_height: float = 0.3,
+                 tilt: str = "ground") -> None:
         super().__init__()
+        if tilt not in ("ground", "given"):
+            raise ValueError(f"BEVPoseSearch: tilt must be 'ground' or 'given', got {tilt!r}")
+        self.tilt = tilt
         if cell <= 0 or extent <= 0 or max_shift < 0 or yaw_range_deg < 0 or yaw_step_deg <= 0:
             raise ValueError(f"BEVPoseSearch: cell, extent, yaw_step_deg must be positive and max_shift, "
                              f"yaw_range_deg non-negative, got cell={cell}, extent={extent}, "
@@ -120,24 +136,31 @@ class BEVPoseSearch(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"cell={self.cell}, extent={self.extent}, max_shift={self.shift_cells * self.cell}, "
-                f"yaw_candidates={self.yaw_offsets.numel()}, min_height={self.min_height}")
+                f"yaw_candidates={self.yaw_offsets.numel()}, min_height={self.min_height}, tilt={self.tilt}")
 
     @torch.no_grad()
     def _search(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
-                R: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+                R: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """(yaw correction (B,), rotation (B, 3, 3), translation (B, 3), score (B,), levelled (B,) bool)."""
         B = src_xyz.shape[0]
         c, S = self.cell, self.shift_cells
-        # the source's structure cells, with the given roll / pitch applied, as 2-D centres
+        # the source's structure cells, levelled (by its ground, or by the given roll / pitch), as 2-D centres
         R = R.float()
         yaw = torch.atan2(R[:, 1, 0], R[:, 0, 0])
-        c0, s0 = torch.cos(-yaw), torch.sin(-yaw)
-        Rz0_inv = torch.zeros_like(R)
-        Rz0_inv[:, 0, 0], Rz0_inv[:, 0, 1], Rz0_inv[:, 1, 0], Rz0_inv[:, 1, 1] = c0, -s0, s0, c0
-        Rz0_inv[:, 2, 2] = 1.0
-        tilt = Rz0_inv @ R  # R = Rz(yaw) @ tilt
-        src = src_xyz.detach().float() @ tilt.transpose(1, 2)
+        tilt = _rot_z(-yaw) @ R  # R = Rz(yaw) @ tilt
+        src_level, tgt_level = tilt, torch.eye(3, device=R.device).expand_as(R)
+        levelled = torch.zeros(B, dtype=torch.bool, device=R.device)
+        height = torch.zeros(B, device=R.device)
+        if self.tilt == "ground":
+            gs, gt = ground_plane(src_xyz, src_mask), ground_plane(tgt_xyz, tgt_mask)
+            levelled = gs.valid & gt.valid
+            src_level = torch.where(levelled[:, None, None], level_rotation(gs.normal), src_level)
+            tgt_level = torch.where(levelled[:, None, None], level_rotation(gt.normal), tgt_level)
+            height = torch.where(levelled, gt.height - gs.height, height)
+        src = src_xyz.detach().float() @ src_level.transpose(1, 2)
+        tgt = tgt_xyz.detach().float() @ tgt_level.transpose(1, 2)
         smap = bev_structure_map(src, src_mask, cell=c, extent=self.extent, min_height=self.min_height)
-        tmap = bev_structure_map(tgt_xyz, tgt_mask, cell=c, extent=self.extent, min_height=self.min_height)
+        tmap = bev_structure_map(tgt, tgt_mask, cell=c, extent=self.extent, min_height=self.min_height)
         G = smap.shape[-1]
         axis = (torch.arange(G, device=smap.device, dtype=torch.float32) + 0.5) * c - self.extent
         # rotate the source maps by every candidate yaw (nearest-cell resampling of the centres)
@@ -171,8 +194,12 @@ class BEVPoseSearch(nn.Module):
         t = torch.zeros(B, 3, device=score.device)
         t[:, 0] = (si.float() - S + di) * c
         t[:, 1] = (sj.float() - S + dj) * c
+        t[:, 2] = height
         step = self.yaw_offsets[1] - self.yaw_offsets[0] if Y > 1 else self.yaw_offsets.new_zeros(())
-        return self.yaw_offsets[yi] + dy * step, t, best
+        dyaw = self.yaw_offsets[yi] + dy * step
+        # source -> target: undo the target's levelling after the levelled motion
+        rot = tgt_level.transpose(1, 2) @ _rot_z(yaw + dyaw) @ src_level
+        return dyaw, rot, (tgt_level.transpose(1, 2) @ t[..., None])[..., 0], best, levelled
 
     def forward(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
                 q: Tensor) -> BEVSearchOutput:
@@ -184,10 +211,23 @@ class BEVPoseSearch(nn.Module):
         if q.shape != (src_xyz.shape[0], 4) or tgt_xyz.shape[0] != src_xyz.shape[0]:
             raise ValueError(f"q must be (B, 4) with B = {src_xyz.shape[0]} and the clouds one batch, got q "
                              f"{tuple(q.shape)}, source {tuple(src_xyz.shape)}, target {tuple(tgt_xyz.shape)}")
-        dyaw, t, score = self._search(src_xyz, src_mask, tgt_xyz, tgt_mask, quat_to_matrix(q.detach()))
+        dyaw, rot, t, score, levelled = self._search(src_xyz, src_mask, tgt_xyz, tgt_mask, quat_to_matrix(q.detach()))
         half = 0.5 * dyaw.to(q.dtype)
         q_yaw = torch.stack([torch.cos(half), torch.zeros_like(half), torch.zeros_like(half), torch.sin(half)], -1)
-        return BEVSearchOutput(quat_mul(q_yaw, q), t.to(q.dtype), score)
+        q_out = quat_mul(q_yaw, q)
+        if bool(levelled.any()):
+            q_ground = matrix_to_quat(rot.to(q.dtype))
+            q_ground = q_ground * torch.where((q_ground * q_out).sum(-1, keepdim=True) < 0, -1.0, 1.0)  # q's hemisphere
+            q_out = torch.where(levelled[:, None], q_ground, q_out)
+        return BEVSearchOutput(q_out, t.to(q.dtype), score)
+
+
+def _rot_z(yaw: Tensor) -> Tensor:
+    """(B, 3, 3) rotations about z by (B,) angles (radians)."""
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    R = torch.zeros(yaw.shape[0], 3, 3, dtype=yaw.dtype, device=yaw.device)
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    return R
 
 
 def _parabolic(score: Tensor, si: Tensor, sj: Tensor, dim: int, circular: bool = False) -> Tensor:
