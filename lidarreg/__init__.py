@@ -42,6 +42,7 @@ _EXPORTS: dict[str, str] = {
     **dict.fromkeys(("ASSOCIATIONS", "create_association"), "lidarreg.layers.association"),
     **dict.fromkeys(("AllToAllGathering", "BATOutput", "BijectiveAssociation"), "lidarreg.layers.bat"),
     **dict.fromkeys(("BEVPoseSearch", "BEVSearchOutput", "bev_structure_map"), "lidarreg.layers.bev_search"),
+    **dict.fromkeys(("GroundPlane", "ground_plane", "level_rotation"), "lidarreg.layers.ground"),
     **dict.fromkeys(("AttentiveCostVolume", "FlowEmbedding3DFlow", "PWCLOCostVolume"), "lidarreg.layers.cost_volume"),
     "KernelPatchEmbedding": "lidarreg.layers.embedding",
     **dict.fromkeys(("RegistrationLoss", "RegistrationLossOutput"), "lidarreg.layers.loss"),
@@ -80,6 +81,7 @@ __all__ = [
     "CheckpointError",
     "FeatureOT",
     "FlowEmbedding3DFlow",
+    "GroundPlane",
     "KernelPatchEmbedding",
     "PWCLOCostVolume",
     "PWCPoseRefiner",
@@ -110,7 +112,9 @@ __all__ = [
     "downsample_mask",
     "geometry",
     "get_sensor",
+    "ground_plane",
     "io",
+    "level_rotation",
     "list_models",
     "list_pretrained",
     "list_sensors",
@@ -149,6 +153,7 @@ if TYPE_CHECKING:  # what static analysis (type checkers, the API reference) see
     from .layers.association import ASSOCIATIONS, create_association
     from .layers.bat import AllToAllGathering, BATOutput, BijectiveAssociation
     from .layers.bev_search import BEVPoseSearch, BEVSearchOutput, bev_structure_map
+    from .layers.ground import GroundPlane, ground_plane, level_rotation
     from .layers.cost_volume import AttentiveCostVolume, FlowEmbedding3DFlow, PWCLOCostVolume
     from .layers.embedding import KernelPatchEmbedding
     from .layers.loss import RegistrationLoss, RegistrationLossOutput

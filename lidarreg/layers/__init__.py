@@ -21,7 +21,8 @@ module                    holds
 ``optimal_transport``     :class:`FeatureOT` and the log-domain Sinkhorn
 ``pose``                  :class:`PoseHead` (pose regression)
 ``procrustes``            :class:`ProcrustesPoseHead` (pose from soft correspondences)
-``bev_search``            :class:`BEVPoseSearch` (coarse yaw and translation from BEV structure)
+``bev_search``            :class:`BEVPoseSearch` (coarse pose from BEV structure and the ground)
+``ground``                :func:`ground_plane` (a scan's ground plane), :func:`level_rotation`
 ``refinement``            :class:`PWCPoseRefiner` and its set upconv
 ``loss``                  :class:`RegistrationLoss`
 ``checks``                the input checks the layers share
@@ -36,6 +37,7 @@ from .bev_search import BEVPoseSearch, BEVSearchOutput, bev_structure_map
 from .bat import AllToAllGathering, BATOutput, BijectiveAssociation
 from .cost_volume import AttentiveCostVolume, FlowEmbedding3DFlow, PWCLOCostVolume
 from .embedding import KernelPatchEmbedding
+from .ground import GroundPlane, ground_plane, level_rotation
 from .loss import RegistrationLoss, RegistrationLossOutput
 from .masks import ProjectionMask, downsample_mask, mask_from_xyz, window_partition, window_reverse
 from .optimal_transport import FeatureOT, log_sinkhorn
@@ -57,6 +59,7 @@ __all__ = [
     "BijectiveAssociation",
     "FeatureOT",
     "FlowEmbedding3DFlow",
+    "GroundPlane",
     "KernelPatchEmbedding",
     "PWCLOCostVolume",
     "PWCPoseRefiner",
@@ -79,6 +82,8 @@ __all__ = [
     "bev_structure_map",
     "create_association",
     "downsample_mask",
+    "ground_plane",
+    "level_rotation",
     "log_sinkhorn",
     "mask_from_xyz",
     "recover_rings",

@@ -11,7 +11,9 @@ robustly:
    point's height (walls, cars and trunks stand on the ground, so the lowest return of a cell
    is mostly ground; the grid weighs far and near road alike);
 2. a plane ``z = a x + b y + c`` starts level at a low quantile of those heights and is
-   refitted by least squares to the cells within a shrinking band of it (0.5, 0.25, 0.12 m).
+   refitted by least squares to the cells within a shrinking band of it (0.5, 0.25, 0.12 m);
+3. two last fits go through the mean of each cell's points within 0.1 m of the plane (a
+   cell's lowest point lies below the road by the range noise, the mean does not).
 
 :func:`level_rotation` is the smallest rotation that turns a plane normal into ``+z``.
 No parameters, no gradient.
@@ -31,6 +33,8 @@ __all__ = ["GroundPlane", "ground_plane", "level_rotation"]
 
 #: inlier bands (m) of the successive least-squares fits
 _BANDS = (0.5, 0.25, 0.12, 0.12)
+#: the band (m) around the plane of the points whose cell means give the final fit
+_FINAL_BAND = 0.1
 
 
 class GroundPlane(NamedTuple):
@@ -86,13 +90,29 @@ def ground_plane(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, r_min: float =
     coef[:, 2] = torch.nan_to_num(start, nan=0.0)
     design = torch.stack([x, y, torch.ones_like(x)], -1)  # (B, C, 3)
     count = has.sum(1)
-    for band in _BANDS:
-        res = z0 - (design @ coef[..., None])[..., 0]
-        w = (has & (res.abs() < band)).float()
+
+    def fit(design: Tensor, z: Tensor, w: Tensor, coef: Tensor) -> tuple[Tensor, Tensor]:
         count = w.sum(1)
         lhs = torch.einsum("bc,bci,bcj->bij", w, design, design) + 1e-6 * torch.eye(3, device=p.device)
-        rhs = torch.einsum("bc,bci,bc->bi", w, design, z0)
-        coef = torch.where((count >= 3)[:, None], torch.linalg.solve(lhs, rhs[..., None])[..., 0], coef)
+        rhs = torch.einsum("bc,bci,bc->bi", w, design, z)
+        return torch.where((count >= 3)[:, None], torch.linalg.solve(lhs, rhs[..., None])[..., 0], coef), count
+
+    for band in _BANDS:  # robust fits to the cells' lowest points
+        res = z0 - (design @ coef[..., None])[..., 0]
+        coef, count = fit(design, z0, (has & (res.abs() < band)).float(), coef)
+    # then to the mean of each cell's points near the plane: the lowest point of a cell lies
+    # below the road by its noise, the mean does not
+    flat_lin = batch * G * G + ij[..., 0] * G + ij[..., 1]
+    for _ in range(2):
+        plane = p[..., 0] * coef[:, None, 0] + p[..., 1] * coef[:, None, 1] + coef[:, None, 2]
+        near = ok & ((p[..., 2] - plane).abs() < _FINAL_BAND)
+        sums = torch.zeros(B * G * G, 4, device=p.device).index_add_(
+            0, flat_lin[near], torch.cat([p[near], torch.ones(int(near.sum()), 1, device=p.device)], 1))
+        sums = sums.view(B, G * G, 4)
+        n_pts = sums[..., 3]
+        mean = sums[..., :3] / n_pts.clamp_min(1.0)[..., None]
+        cells = torch.stack([mean[..., 0], mean[..., 1], torch.ones_like(n_pts)], -1)
+        coef, count = fit(cells, mean[..., 2], (n_pts > 0).float(), coef)
     valid = count >= min_cells
     n = torch.stack([-coef[:, 0], -coef[:, 1], torch.ones_like(coef[:, 0])], -1)
     norm = n.norm(dim=-1)
