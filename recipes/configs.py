@@ -92,6 +92,11 @@ class RegFormerConfig:
     refine_windows: tuple[tuple[int, int], ...] = ((11, 41), (7, 25), (5, 15))
     refine_k_target: tuple[int, ...] = (10, 6, 6)
     refine_detach_pose: bool = False
+    refine_start_noise: tuple[float, float] = (0.0, 0.0)
+    """Training only: the refiner starts from the coarse pose moved by a random offset of up to
+    this many metres (x, y; a quarter of it in z) and degrees (yaw; a third of it in roll and
+    pitch), so that it learns to correct what a good coarse pose (the BEV search's) leaves
+    (the level-3 loss keeps the unperturbed pose). Not in the paper."""
     output_level: int = 0
     """Which level's pose is ``output.transform`` (Table 9: 3, 2, 1 or 0)."""
     # --- loss (Sec. 3.8)
@@ -122,6 +127,8 @@ class RegFormerConfig:
             raise ValueError(f"pose_head must be 'regression' or 'procrustes', got {self.pose_head!r}")
         if self.coarse_pose not in ("head", "bev_search"):
             raise ValueError(f"coarse_pose must be 'head' or 'bev_search', got {self.coarse_pose!r}")
+        if len(self.refine_start_noise) != 2 or min(self.refine_start_noise) < 0:
+            raise ValueError(f"refine_start_noise must be (metres, degrees) >= 0, got {self.refine_start_noise!r}")
         if self.bev_tilt not in ("ground", "given"):
             raise ValueError(f"bev_tilt must be 'ground' or 'given', got {self.bev_tilt!r}")
         if self.rows not in (None, "elevation", "ring"):

@@ -13,12 +13,14 @@ There is no model code here beyond the composition: every box is a layer of
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from einops import rearrange
 from torch import Tensor, nn
 
-from lidarreg.geometry import se3_from_qt, se3_to_qt
+from lidarreg.geometry import compose_qt, se3_from_qt, se3_to_qt
 from lidarreg.layers import (BEVPoseSearch, FeatureOT, PoseHead, ProcrustesPoseHead, PWCPoseRefiner, PyramidLevel, RangeImage,
                              RangeProjection, RegistrationLoss, log_sinkhorn, soft_correspondences)
 from lidarreg.models import ModelSpec, RegistrationModel, RegistrationOutput, model_spec
@@ -158,8 +160,12 @@ class RegFormer(RegistrationModel, nn.Module):
         logits_img = rearrange(logits, "b (h w) c -> b h w c", h=h3, w=w3)
         # 5. PWC refinement on levels 2, 1, 0 (Eq. 16-17)
         coarse = PyramidLevel(xyz=s3.xyz, feat=me_img, mask=s3.mask, row_elevation=s3.row_elevation)
-        refined = self.refiner(list(src[:3]), list(tgt[:3]), coarse, q3, t3_, coarse_logits=logits_img)
+        q_start, t_start = q3, t3_
+        if self.training and max(self.config.refine_start_noise) > 0 and init_pose is None:
+            q_start, t_start = _perturb(q3, t3_, *self.config.refine_start_noise)
+        refined = self.refiner(list(src[:3]), list(tgt[:3]), coarse, q_start, t_start, coarse_logits=logits_img)
         poses = list(refined.poses)
+        poses[3] = (q3, t3_)  # the level-3 loss sees the coarse pose itself
         transforms = [se3_from_qt(q, t) for q, t in poses]
         attention = None
         if return_attention:
@@ -245,3 +251,18 @@ def _split(level: PyramidLevel, B: int) -> tuple[PyramidLevel, PyramidLevel]:
         return PyramidLevel(xyz=level.xyz[sl], feat=level.feat[sl], mask=level.mask[sl], row_elevation=re)
 
     return part(slice(0, B)), part(slice(B, 2 * B))
+
+
+def _perturb(q: Tensor, t: Tensor, metres: float, degrees: float) -> tuple[Tensor, Tensor]:
+    """``(q, t)`` (B, 4), (B, 3) moved by a random pose: uniform offsets of up to ``metres`` in x, y
+    (a quarter in z) and rotations of up to ``degrees`` about z (a third about x, y), applied in
+    the target frame; the offset is a constant, the gradient passes to ``q`` and ``t``."""
+    B = q.shape[0]
+    scale_t = q.new_tensor([metres, metres, 0.25 * metres])
+    scale_r = q.new_tensor([degrees / 3, degrees / 3, degrees]) * (math.pi / 180)
+    dt = (torch.rand(B, 3, dtype=q.dtype, device=q.device) * 2 - 1) * scale_t
+    rv = (torch.rand(B, 3, dtype=q.dtype, device=q.device) * 2 - 1) * scale_r
+    angle = rv.norm(dim=-1, keepdim=True)
+    axis = rv / angle.clamp_min(1e-12)
+    dq = torch.cat([torch.cos(0.5 * angle), axis * torch.sin(0.5 * angle)], -1)
+    return compose_qt(dq, dt, q, t)

@@ -229,3 +229,28 @@ def test_the_network_starts_its_refinement_from_the_search():
         q_gt = matrix_to_quat(T[None, :3, :3])
         inj = model([src], [tgt], init_pose=(q_gt, T[None, :3, 3]))
     assert torch.allclose(inj.poses[-1][1], T[None, :3, 3])
+
+
+@pytest.mark.filterwarnings("ignore:RangeProjection")
+def test_refiner_start_noise_is_training_only_and_keeps_the_coarse_pose():
+    src, tgt, _ = _pair(21, 3.0, (6.0, 0.5))
+    model = recipes.create_model("regformer_pp_kitti_bev", refine_start_noise=(0.5, 1.5), drop_path=0.0)
+    plain = recipes.create_model("regformer_pp_kitti_bev", drop_path=0.0)
+    plain.load_state_dict(model.state_dict())
+    starts = []
+    model.refiner.register_forward_hook(lambda m, args, out: starts.append((args[3].clone(), args[4].clone())))
+    torch.manual_seed(0)
+    with torch.no_grad():
+        model.eval()
+        a, b = model([src], [tgt]), plain.eval()([src], [tgt])
+    assert all(torch.equal(x, y) for x, y in zip(a.transforms, b.transforms))  # eval: no noise
+    model.train()
+    with torch.no_grad():
+        noisy = model([src], [tgt])
+    (q_start, t_start), q3, t3 = starts[-1], *noisy.poses[3]
+    moved = (t_start - t3).abs()[0]
+    assert 0 < moved[0] <= 0.5 and 0 < moved[1] <= 0.5 and moved[2] <= 0.125
+    assert torch.allclose(q3, a.poses[3][0], atol=1e-5) and torch.allclose(t3, a.poses[3][1], atol=1e-4)
+    assert 0 < rre_deg(quat_to_matrix(q_start), quat_to_matrix(q3)) < 1.7
+    with pytest.raises(ValueError, match="refine_start_noise"):
+        recipes.RegFormerConfig(refine_start_noise=(-1.0, 0.0))
