@@ -4,6 +4,7 @@ gradients against one process, bit-exact resume after a real kill, the loss goin
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -761,3 +762,22 @@ def test_best_key_weighs_rotation_and_translation():
     assert best_key(a)[1] == pytest.approx(-(0.18 / 2 + 0.96 / 5))
     assert is_better({"rr": 0.9, "rte_mean_all": 5.0, "rre_mean_all": 9.0}, {"rr": 0.8, "rte_mean_all": 0.1, "rre_mean_all": 0.1})
     assert is_better(a, None) and best_key({"rr": None})[1] == float("-inf")
+
+
+def test_offset_injection_measures_what_the_refiner_corrects(tmp_path):
+    from lidarreg.geometry import se3_from_qt
+    from lidarreg.sim import LidarModel
+    from lidarreg.train import ValidationConfig
+    from lidarreg.train.validation import INJECT_OFFSET, Validator
+
+    class _Holds(torch.nn.Module):  # a network whose refiner changes nothing: it returns its start
+        def forward(self, src, tgt, init_pose=None):
+            T = se3_from_qt(*init_pose) if init_pose is not None else torch.eye(4).expand(len(src), 4, 4)
+            return type("Out", (), {"transform": T, "transforms": [T, T]})()
+
+    sensor = LidarModel("tiny", tuple(TINY_ELEVATIONS), 256, 60.0)
+    v = Validator(ValidationConfig(every=1, seeds=(2000,), pairs_per_seed=2, gap=10), sensor, tmp_path / "cache")
+    res = v(_Holds())
+    assert res["inject_rte_mean_all"] < 1e-4 and res["inject_rre_mean_all"] < 0.05
+    assert res["inject_offset_rte_mean_all"] == pytest.approx(math.hypot(*INJECT_OFFSET[:2]), abs=1e-3)
+    assert res["inject_offset_rre_mean_all"] == pytest.approx(INJECT_OFFSET[2], abs=0.05)

@@ -15,7 +15,10 @@ data never uses, and scores a model on them in both directions:
   pose), and ``constant_rte``, the mean RTE of the best constant translation (the oracle
   mean of the pairs): a network that has not learned translation is no better than it;
 * the true-pose injection test (``inject_*``): the network run with the true pose given as
-  its initial pose, i.e. what its refiner makes of a perfect start.
+  its initial pose, i.e. what its refiner makes of a perfect start; and ``inject_offset_*``,
+  the same from the true pose moved by :data:`INJECT_OFFSET` (0.5 m, 1 deg of yaw, the sign
+  alternating over the pairs): a refiner that corrects ends below 0.5 m / 1 deg, one that
+  does not stays there.
 """
 
 from __future__ import annotations
@@ -33,10 +36,26 @@ from lidarreg.evaluation.metrics import registration_errors
 
 from .config import ValidationConfig
 
-__all__ = ["RR_MAX_RRE_DEG", "RR_MAX_RTE_M", "Validator", "as_scalars", "best_key", "is_better", "read_validation", "score_estimates"]
+__all__ = ["INJECT_OFFSET", "RR_MAX_RRE_DEG", "RR_MAX_RTE_M", "Validator", "as_scalars", "best_key", "is_better", "read_validation", "score_estimates"]
 
 #: the registration-recall thresholds of the simulator benchmarks (KITTI, 10 frames)
 RR_MAX_RTE_M, RR_MAX_RRE_DEG = 2.0, 5.0
+
+#: (x, y metres, yaw degrees) of the offset start of the ``inject_offset_*`` test
+INJECT_OFFSET = (0.4, 0.3, 1.0)
+
+
+def _offset_poses(T: np.ndarray) -> np.ndarray:
+    """(P, 4, 4) true poses off by exactly +-INJECT_OFFSET (RTE 0.5 m, RRE 1 deg; sign alternating)."""
+    out = np.array(T, dtype=np.float64, copy=True)
+    for i in range(len(out)):
+        sign = 1.0 if i % 2 == 0 else -1.0
+        a = np.radians(sign * INJECT_OFFSET[2])
+        Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        out[i, :3, :3] = Rz @ out[i, :3, :3]
+        out[i, 0, 3] += sign * INJECT_OFFSET[0]
+        out[i, 1, 3] += sign * INJECT_OFFSET[1]
+    return out
 
 
 def _corr(a: np.ndarray, b: np.ndarray) -> float | None:
@@ -115,8 +134,12 @@ class Validator:
 
     # ------------------------------------------------------------------ scoring
     @torch.no_grad()
-    def _run(self, model, pairs, inject: bool) -> list[np.ndarray]:
-        """(P, 4, 4) estimates of every level (finest first) of ``model`` on ``pairs``."""
+    def _run(self, model, pairs, inject: bool, offset: bool = False) -> list[np.ndarray]:
+        """(P, 4, 4) estimates of every level (finest first) of ``model`` on ``pairs`` (``inject``:
+        from the true pose, ``offset``: moved by :data:`INJECT_OFFSET`)."""
+        starts = np.stack([p[2] for p in pairs])
+        if offset:
+            starts = _offset_poses(starts)
         from lidarreg.geometry import se3_to_qt
         from lidarreg.models.protocol import model_device
 
@@ -128,7 +151,7 @@ class Validator:
             tgt = [torch.from_numpy(np.ascontiguousarray(p[1][:, :3])).to(device) for p in chunk]
             kwargs = {}
             if inject:
-                q, t = se3_to_qt(torch.from_numpy(np.stack([p[2] for p in chunk])).float().to(device))
+                q, t = se3_to_qt(torch.from_numpy(starts[i:i + self.batch]).float().to(device))
                 kwargs["init_pose"] = (q, t)
             out = model(src, tgt, **kwargs)
             transforms = list(getattr(out, "transforms", None) or [out.transform])
@@ -173,6 +196,9 @@ class Validator:
                 if inj:
                     sc = score_estimates(inj[output_level if output_level < len(inj) else 0], gt, "inject_")
                     res.update({k: sc[k] for k in ("inject_rr", "inject_rte_mean_all", "inject_rre_mean_all")})
+                    off = self._run(model, pairs, inject=True, offset=True)
+                    sc = score_estimates(off[output_level if output_level < len(off) else 0], gt, "inject_offset_")
+                    res.update({k: sc[k] for k in ("inject_offset_rte_mean_all", "inject_offset_rre_mean_all")})
         finally:
             model.train(was_training)
         return res
