@@ -163,7 +163,10 @@ class RegFormer(RegistrationModel, nn.Module):
         q_start, t_start = q3, t3_
         if self.training and max(self.config.refine_start_noise) > 0 and init_pose is None:
             q_start, t_start = _perturb(q3, t3_, *self.config.refine_start_noise)
-        refined = self.refiner(list(src[:3]), list(tgt[:3]), coarse, q_start, t_start, coarse_logits=logits_img)
+        # in inference the levels finer than the output level are not computed
+        stop = 0 if self.training else self.config.output_level
+        refined = self.refiner(list(src[:3]), list(tgt[:3]), coarse, q_start, t_start, coarse_logits=logits_img,
+                               stop_level=stop)
         poses = list(refined.poses)
         poses[3] = (q3, t3_)  # the level-3 loss sees the coarse pose itself
         transforms = [se3_from_qt(q, t) for q, t in poses]

@@ -638,3 +638,21 @@ def test_refiner_forward_backward_on_kitti():
         for part in (refiner.cost[lv], refiner.upconv[lv], refiner.mask_upconv[lv], refiner.embed[lv],
                      refiner.head[lv]):
             assert sum(float(p.grad.abs().sum()) for p in part.parameters()) > 0
+
+
+def test_stop_level_computes_the_coarser_levels_alike():
+    import recipes
+
+    torch.manual_seed(0)
+    full = recipes.create_model("regformer_pp_kitti", drop_path=0.0).eval()
+    src = [torch.randn(3000, 3) * 10]
+    tgt = [src[0] + torch.tensor([0.5, 0.0, 0.0])]
+    with torch.no_grad():
+        ref = full(src, tgt)
+        for level in (1, 2, 3):
+            short = recipes.RegFormer(full.config.override(output_level=level)).eval()
+            short.load_state_dict(full.state_dict())
+            out = short(src, tgt)
+            assert torch.allclose(out.transform, ref.transforms[level], atol=1e-6)
+            for lv in range(level):  # not computed: they repeat the output level
+                assert torch.equal(out.transforms[lv], out.transforms[level])

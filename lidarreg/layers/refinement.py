@@ -73,9 +73,10 @@ class RefinerOutput(NamedTuple):
 
     Attributes:
         poses: ``[(q_0, t_0), (q_1, t_1), (q_2, t_2), (q_3, t_3)]``, finest first; each q
-            (B, 4) unit (w, x, y, z), t (B, 3); index 3 is the input initial pose.
+            (B, 4) unit (w, x, y, z), t (B, 3); index 3 is the input initial pose. Levels
+            finer than ``stop_level`` (not computed) repeat the pose of ``stop_level``.
         embeddings: ``[ME_0, ME_1, ME_2, ME_3]``: (B, h_l, w_l, C) motion embeddings, zero at
-            invalid pixels; index 3 is the input coarse embedding.
+            invalid pixels; index 3 is the input coarse embedding; None for levels not computed.
     """
 
     poses: list[tuple[Tensor, Tensor]]
@@ -271,6 +272,8 @@ class PWCPoseRefiner(nn.Module):
         coarse_logits: optional (B, h3, w3, C3) attention logits of the initial pose head
             (``PoseHead(..., return_logits=True)``) for the embedding mask; None means zero
             logits (a uniform mask at level 3).
+        stop_level: the finest level computed (0: all; a network that outputs level 2 needs
+            no levels 1 and 0 in inference).
         Returns :class:`RefinerOutput` ``(poses, embeddings)``, finest first.
     """
 
@@ -406,8 +409,11 @@ class PWCPoseRefiner(nn.Module):
         t3: Tensor,
         *,
         coarse_logits: Tensor | None = None,
+        stop_level: int = 0,
     ) -> RefinerOutput:
         self._check_inputs(source, target, coarse, q3, t3, coarse_logits)
+        if stop_level not in (0, 1, 2, 3):
+            raise ValueError(f"stop_level must be 0, 1, 2 or 3, got {stop_level!r}")
         poses: list = [None, None, None, (q3, t3)]
         embeddings: list = [None, None, None, coarse.feat]
         prev = coarse
@@ -416,6 +422,9 @@ class PWCPoseRefiner(nn.Module):
                        else zero_invalid(coarse_logits, coarse.mask))
         q, t = q3, t3
         for lv in (2, 1, 0):
+            if lv < stop_level:  # not computed: the finer levels repeat the pose of stop_level
+                poses[lv], embeddings[lv] = (q, t), None
+                continue
             src, tgt = source[lv], target[lv]
             if self.detach_pose:
                 q, t = q.detach(), t.detach()
