@@ -7,7 +7,9 @@ Prints, for ``regformer_pp_kitti`` (eval mode, no grad) on
 * the median time of ``small_gicp.align`` (GICP, 0.25 m downsampling, 2 threads);
 * their ratio (bar: <= 4);
 * the peak memory of one forward, and the parameter count;
-* the forward time at a custom 128 x 3584 sensor against 64 x 1792 (bar: <= 5 for 4x pixels).
+* the forward time at a custom 128 x 3584 sensor against 64 x 1792 (bar: <= 5 for 4x pixels);
+* ``register()`` of the bundled weights end to end (projection included) against GICP on the
+  same pair, alternated run by run: the medians and their ratio (bar: <= 1.0).
 
 On a GPU (``--device cuda``): CUDA-synchronised timing after warm-up, fp32 and bf16.
 
@@ -21,7 +23,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import statistics
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -93,6 +97,26 @@ def main() -> int:
     res["forward_64x1792_elevation_ms"] = median_ms(lambda: fwd(small), device, repeat=args.repeat)
     res["forward_128x3584_ms"] = median_ms(lambda: fwd(model_big), device, repeat=args.repeat)
     res["scaling_ratio"] = res["forward_128x3584_ms"] / res["forward_64x1792_elevation_ms"]
+    # the bundled network's register() against GICP, alternated (what a user compares)
+    if device.type == "cpu":
+        import small_gicp
+
+        src64, tgt64 = src[:, :3].astype(np.float64), tgt[:, :3].astype(np.float64)
+        bundled = recipes.load_pretrained().eval()
+        bundled.register(src, tgt)
+        t_net, t_gicp = [], []
+        for _ in range(max(args.repeat, 5)):
+            t0 = time.perf_counter()
+            bundled.register(src, tgt)
+            t_net.append(1e3 * (time.perf_counter() - t0))
+            t0 = time.perf_counter()
+            small_gicp.align(tgt64, src64, registration_type="GICP", downsampling_resolution=0.25,
+                             num_threads=args.threads)
+            t_gicp.append(1e3 * (time.perf_counter() - t0))
+        res["bundled_register_ms"] = statistics.median(t_net)
+        res["bundled_gicp_ms"] = statistics.median(t_gicp)
+        res["bundled_ratio_to_gicp"] = res["bundled_register_ms"] / res["bundled_gicp_ms"]
+        res["bundled_output_level"] = bundled.config.output_level
     res["translation_gicp"] = T_gicp[:3, 3].round(3).tolist()
     res["translation_net_untrained"] = T_net[:3, 3].round(3).tolist()
 
@@ -109,6 +133,9 @@ def main() -> int:
     print(f"forward 64x1792 (elevation rows) {res['forward_64x1792_elevation_ms']:9.1f} ms")
     print(f"forward 128x3584                 {res['forward_128x3584_ms']:9.1f} ms")
     print(f"scaling ratio (4x pixels)        {res['scaling_ratio']:9.2f}   (bar <= 5)")
+    if "bundled_register_ms" in res:
+        print(f"bundled register() (output level {res['bundled_output_level']}) {res['bundled_register_ms']:7.1f} ms   "
+              f"GICP alternated {res['bundled_gicp_ms']:.1f} ms   ratio {res['bundled_ratio_to_gicp']:.2f}   (bar <= 1.0)")
     return 0
 
 

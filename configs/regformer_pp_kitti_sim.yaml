@@ -10,9 +10,9 @@
 #
 # Pairs from simulated drives through procedural cities, swapped at random (both directions),
 # with a yaw augmentation and frame gaps up to 12 (schedule.stages); validation on ten held-out
-# drives (seeds 2000-2009) every 100 steps keeps the best model in <dir>/best.safetensors.
-# The coarse yaw and translation come from the bird's-eye-view structure search
-# (docs/bev_search.md: why); the network learns the rotation head and the refiner.
+# drives (seeds 2000-2009, 80 pairs) every 150 steps keeps the best model in <dir>/best.safetensors.
+# The coarse pose comes from the bird's-eye-view structure search levelled by the ground planes
+# (docs/bev_search.md: why); the network learns the translation residual and the refiner.
 model:
   name: regformer_pp_kitti_bev
   overrides: {}
@@ -73,9 +73,9 @@ checkpoint:
   keep: 2
   export: regformer_pp_kitti_sim.safetensors
 validation:
-  every: 100
+  every: 150
   seeds: [2000, 2001, 2002, 2003, 2004, 2005, 2006, 2007, 2008, 2009]
   gap: 10
-  pairs_per_seed: 2
+  pairs_per_seed: 4
   both_directions: true
   inject_true_pose: true

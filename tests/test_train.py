@@ -781,3 +781,23 @@ def test_offset_injection_measures_what_the_refiner_corrects(tmp_path):
     assert res["inject_rte_mean_all"] < 1e-4 and res["inject_rre_mean_all"] < 0.05
     assert res["inject_offset_rte_mean_all"] == pytest.approx(math.hypot(*INJECT_OFFSET[:2]), abs=1e-3)
     assert res["inject_offset_rre_mean_all"] == pytest.approx(INJECT_OFFSET[2], abs=0.05)
+
+
+def test_resume_accepts_fields_the_network_gained_and_names_changed_ones(tmp_path):
+    from lidarreg.train.trainer import save_checkpoint
+
+    cfg = tiny(tmp_path / "run", schedule={"steps": 4})
+    result = Trainer(cfg, progress=False).fit(max_minutes=0.0)
+    state = load_checkpoint(result.checkpoint)
+    kwargs = json.loads(state["model_kwargs"])
+    # a checkpoint of before the network gained a field (at its default now): resumes, warns
+    older = dict(kwargs)
+    older.pop("refine_start_noise")
+    save_checkpoint({**state, "model_kwargs": json.dumps(older)}, result.checkpoint)
+    with pytest.warns(UserWarning, match="gained fields since.*refine_start_noise"):
+        assert Trainer(cfg, resume=True, progress=False).step == result.step
+    # a field whose value differs: refused, by name
+    other = {**kwargs, "output_level": 2}
+    save_checkpoint({**state, "model_kwargs": json.dumps(other)}, result.checkpoint)
+    with pytest.raises(ConfigError, match="output_level: 2 -> 0"):
+        Trainer(cfg, resume=True, progress=False)

@@ -479,9 +479,25 @@ class Trainer:
         """Restore a checkpoint of :meth:`state_dict` (checks that it belongs to this run)."""
         saved = _completed(state["config"])
         now = self.config.to_dict()
-        if saved["model"] != now["model"] or self._saved_kwargs(state) != self._spec_kwargs():
+        if saved["model"] != now["model"]:
             raise ConfigError("the checkpoint was written for another model section: "
                               f"{saved['model']} vs {now['model']} (start a new run folder)")
+        old_kwargs, new_kwargs = self._saved_kwargs(state), self._spec_kwargs()
+        if old_kwargs != new_kwargs:
+            # a field the network gained since (at its default: the same network) does not end the
+            # run; a value that differs does
+            if not (isinstance(old_kwargs, dict) and isinstance(new_kwargs, dict)):
+                raise ConfigError("the checkpoint was written for another network (start a new run folder)")
+            differ = sorted(k for k in old_kwargs.keys() & new_kwargs.keys() if old_kwargs[k] != new_kwargs[k])
+            gone = sorted(old_kwargs.keys() - new_kwargs.keys())
+            if differ or gone:
+                raise ConfigError("the checkpoint was written for another network: "
+                                  + ", ".join([f"{k}: {old_kwargs[k]!r} -> {new_kwargs[k]!r}" for k in differ]
+                                              + [f"{k}: no longer a field" for k in gone])
+                                  + " (start a new run folder)")
+            if self.is_main:
+                warnings.warn("resuming a network that has gained fields since, at their defaults: "
+                              + ", ".join(sorted(new_kwargs.keys() - old_kwargs.keys())), stacklevel=2)
         if saved["data"] != now["data"] or saved["runtime"]["seed"] != now["runtime"]["seed"]:
             changed = _changed(saved, now)
             data_changes = [k for k in changed if k.startswith("data.") and k not in _HARMLESS]
