@@ -9,11 +9,13 @@ Usage::
 
     python benchmarks/evaluate_bundled.py CHECKPOINT [--seeds 1000 1001 1002 1003 1004]
         [--frames 60] [--bundle | --out-dir DIR] [--steps N] [--hours H] [--machine "..."]
-        [--command "..."] [--budget "..."] [--run RUN_DIR]
+        [--command "..."] [--budget "..."] [--run RUN_DIR] [--output-level N]
 
 ``--bundle`` copies the checkpoint to recipes/weights/regformer_pp_kitti_sim.safetensors and
 writes the card next to it (config, training command, steps, hours, machine, commit, results,
 the validation learning curve of ``--run``); ``--out-dir`` writes both to another folder.
+``--output-level N`` bundles the weights with the network's ``output_level`` set to N, ``auto``
+to the level the validation picks for the run's best checkpoint (``best.json`` of ``--run``).
 """
 
 from __future__ import annotations
@@ -39,6 +41,32 @@ from lidarreg.evaluation.ground_truth import refine_ground_truth  # noqa: E402
 from lidarreg.sim import Simulator  # noqa: E402
 
 from _common import kitti_scan  # noqa: E402
+
+
+def validated_level(record: dict) -> int:
+    """The output level with the lowest mean ``rte_l / 2 m + rre_l / 5 deg`` of a validation record."""
+    from lidarreg.train.validation import RR_MAX_RRE_DEG, RR_MAX_RTE_M
+
+    levels = [lv for lv in range(4) if record.get(f"rte_l{lv}") is not None and record.get(f"rre_l{lv}") is not None]
+    if not levels:
+        raise ValueError("the validation record has no per-level errors (rte_l0 .. rre_l3)")
+    return min(levels, key=lambda lv: record[f"rte_l{lv}"] / RR_MAX_RTE_M + record[f"rre_l{lv}"] / RR_MAX_RRE_DEG)
+
+
+def with_output_level(path: Path, level: int) -> Path:
+    """A copy of the model file ``path`` whose network outputs level ``level`` (same weights and metadata)."""
+    from safetensors import safe_open
+
+    from lidarreg.models.checkpoint import save_model
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata() or {}
+    kwargs = json.loads(meta["kwargs"])
+    kwargs["output_level"] = int(level)
+    model = recipes.create_model(meta["model"], **kwargs)
+    model.load_state_dict(recipes.load_model(path).state_dict())
+    extra = {k: v for k, v in meta.items() if k in ("train_step", "train_steps", "schedule_step")}
+    return save_model(model, path.with_name(f"{path.stem}_level{level}.safetensors"), extra=extra)
 
 
 def score(method, pairs) -> tuple[dict, list]:
@@ -120,6 +148,9 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=None, help="training steps of the checkpoint (for the card)")
     ap.add_argument("--command", default="", help="the training command (for the card)")
     ap.add_argument("--budget", default="", help="the training budget used (for the card)")
+    ap.add_argument("--output-level", default=None, choices=["0", "1", "2", "3", "auto"],
+                    help="bundle with this output level; auto: the level the validation of --run picks for its "
+                         "best checkpoint (lowest rte_l / 2 m + rre_l / 5 deg in best.json)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     ckpt = args.checkpoint
@@ -128,6 +159,13 @@ def main() -> int:
 
         args.steps = args.steps if args.steps is not None else int(load_checkpoint(ckpt)["step"])
         ckpt = export_training_checkpoint(ckpt, ckpt.with_suffix(".safetensors"))
+    if args.output_level == "auto":
+        if args.run is None or not (args.run / "best.json").exists():
+            ap.error("--output-level auto needs --run with a best.json (validation.every > 0)")
+        args.output_level = str(validated_level(json.loads((args.run / "best.json").read_text())))
+        print(f"output level picked by the validation: {args.output_level}")
+    if args.output_level is not None:
+        ckpt = with_output_level(ckpt, int(args.output_level))
     args.checkpoint = ckpt
     model = recipes.load_model(ckpt).eval()
     net = lambda s, t: model.register(s, t)  # noqa: E731

@@ -30,5 +30,5 @@ hours=$(python -c "print(round(($(date +%s) - $start) / 3600, 3))")
 best="$OUT/run/best.safetensors"
 [ -f "$best" ] || best="$OUT/run/model.safetensors"
 # shellcheck disable=SC2086
-python benchmarks/evaluate_bundled.py "$best" --out-dir "$OUT" --run "$OUT/run" --hours "$hours" ${EVAL_ARGS:-} \
+python benchmarks/evaluate_bundled.py "$best" --out-dir "$OUT" --run "$OUT/run" --hours "$hours" --output-level auto ${EVAL_ARGS:-} \
   --command "bash benchmarks/train_oneshot.sh OUT $MINUTES $*" --budget "$MINUTES minutes from the committed weights"
