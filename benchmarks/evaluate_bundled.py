@@ -160,10 +160,12 @@ def main() -> int:
         args.steps = args.steps if args.steps is not None else int(load_checkpoint(ckpt)["step"])
         ckpt = export_training_checkpoint(ckpt, ckpt.with_suffix(".safetensors"))
     if args.output_level == "auto":
-        if args.run is None or not (args.run / "best.json").exists():
-            ap.error("--output-level auto needs --run with a best.json (validation.every > 0)")
-        args.output_level = str(validated_level(json.loads((args.run / "best.json").read_text())))
-        print(f"output level picked by the validation: {args.output_level}")
+        if args.run is not None and (args.run / "best.json").exists():
+            args.output_level = str(validated_level(json.loads((args.run / "best.json").read_text())))
+            print(f"output level picked by the validation: {args.output_level}")
+        else:  # no validation records: the checkpoint's own level
+            print("--output-level auto: no best.json in --run (validation off); the checkpoint's output level is kept")
+            args.output_level = None
     if args.output_level is not None:
         ckpt = with_output_level(ckpt, int(args.output_level))
     args.checkpoint = ckpt

@@ -640,6 +640,7 @@ def test_refiner_forward_backward_on_kitti():
             assert sum(float(p.grad.abs().sum()) for p in part.parameters()) > 0
 
 
+@pytest.mark.filterwarnings("ignore:RangeProjection")
 def test_stop_level_computes_the_coarser_levels_alike():
     import recipes
 
