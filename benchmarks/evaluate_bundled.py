@@ -44,28 +44,24 @@ from _common import kitti_scan  # noqa: E402
 
 
 def validated_level(record: dict) -> int:
-    """The output level with the lowest mean ``rte_l / 2 m + rre_l / 5 deg`` of a validation record."""
-    from lidarreg.train.validation import RR_MAX_RRE_DEG, RR_MAX_RTE_M
+    """The output level with the lowest ``threshold_error`` (RTE / 2 m + RRE / 5 deg, the ordering of
+    the validation) of a validation record's per-level mean errors."""
+    from lidarreg.train.validation import threshold_error
 
     levels = [lv for lv in range(4) if record.get(f"rte_l{lv}") is not None and record.get(f"rre_l{lv}") is not None]
     if not levels:
         raise ValueError("the validation record has no per-level errors (rte_l0 .. rre_l3)")
-    return min(levels, key=lambda lv: record[f"rte_l{lv}"] / RR_MAX_RTE_M + record[f"rre_l{lv}"] / RR_MAX_RRE_DEG)
+    return min(levels, key=lambda lv: threshold_error(record[f"rte_l{lv}"], record[f"rre_l{lv}"]))
 
 
 def with_output_level(path: Path, level: int) -> Path:
     """A copy of the model file ``path`` whose network outputs level ``level`` (same weights and metadata)."""
-    from safetensors import safe_open
+    from lidarreg.models.checkpoint import checkpoint_info, save_model
 
-    from lidarreg.models.checkpoint import save_model
-
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata() or {}
-    kwargs = json.loads(meta["kwargs"])
-    kwargs["output_level"] = int(level)
-    model = recipes.create_model(meta["model"], **kwargs)
+    info = checkpoint_info(path)
+    model = recipes.create_model(info.name, **{**info.kwargs, "output_level": int(level)})
     model.load_state_dict(recipes.load_model(path).state_dict())
-    extra = {k: v for k, v in meta.items() if k in ("train_step", "train_steps", "schedule_step")}
+    extra = {k: v for k, v in info.metadata.items() if k in ("train_step", "train_steps", "schedule_step")}
     return save_model(model, path.with_name(f"{path.stem}_level{level}.safetensors"), extra=extra)
 
 

@@ -36,7 +36,8 @@ from lidarreg.evaluation.metrics import registration_errors
 
 from .config import ValidationConfig
 
-__all__ = ["INJECT_OFFSET", "RR_MAX_RRE_DEG", "RR_MAX_RTE_M", "Validator", "as_scalars", "best_key", "is_better", "read_validation", "score_estimates"]
+__all__ = ["INJECT_OFFSET", "RR_MAX_RRE_DEG", "RR_MAX_RTE_M", "Validator", "as_scalars", "best_key", "is_better", "read_validation",
+           "score_estimates", "threshold_error"]
 
 #: the registration-recall thresholds of the simulator benchmarks (KITTI, 10 frames)
 RR_MAX_RTE_M, RR_MAX_RRE_DEG = 2.0, 5.0
@@ -47,12 +48,12 @@ INJECT_OFFSET = (0.4, 0.3, 1.0)
 
 def _offset_poses(T: np.ndarray) -> np.ndarray:
     """(P, 4, 4) true poses off by exactly +-INJECT_OFFSET (RTE 0.5 m, RRE 1 deg; sign alternating)."""
+    from lidarreg.data.augment import euler_zyx_to_matrix
+
     out = np.array(T, dtype=np.float64, copy=True)
     for i in range(len(out)):
         sign = 1.0 if i % 2 == 0 else -1.0
-        a = np.radians(sign * INJECT_OFFSET[2])
-        Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
-        out[i, :3, :3] = Rz @ out[i, :3, :3]
+        out[i, :3, :3] = euler_zyx_to_matrix(np.radians(sign * INJECT_OFFSET[2]), 0.0, 0.0) @ out[i, :3, :3]
         out[i, 0, 3] += sign * INJECT_OFFSET[0]
         out[i, 1, 3] += sign * INJECT_OFFSET[1]
     return out
@@ -170,7 +171,11 @@ class Validator:
         try:
             levels = self._run(model, pairs, inject=False)
             output_level = int(getattr(getattr(model, "config", None), "output_level", 0))
-            est = levels[output_level if output_level < len(levels) else 0]
+
+            def output(levels: list[np.ndarray]) -> np.ndarray:  # the pose the network outputs
+                return levels[output_level if output_level < len(levels) else 0]
+
+            est = output(levels)
             res = score_estimates(est, gt)
             res["pairs"] = len(pairs)
             direction = np.array([p[3] for p in pairs])
@@ -189,28 +194,32 @@ class Validator:
             t_gt = gt[:, :3, 3]
             res["constant_rte"] = float(np.linalg.norm(t_gt - t_gt.mean(0), axis=1).mean())
             if self.cfg.inject_true_pose:
-                try:
-                    inj = self._run(model, pairs, inject=True)
-                except TypeError:  # a network without an init_pose argument
-                    inj = None
-                if inj:
-                    sc = score_estimates(inj[output_level if output_level < len(inj) else 0], gt, "inject_")
-                    res.update({k: sc[k] for k in ("inject_rr", "inject_rte_mean_all", "inject_rre_mean_all")})
-                    off = self._run(model, pairs, inject=True, offset=True)
-                    sc = score_estimates(off[output_level if output_level < len(off) else 0], gt, "inject_offset_")
-                    res.update({k: sc[k] for k in ("inject_offset_rte_mean_all", "inject_offset_rre_mean_all")})
+                for prefix, offset, keys in (("inject_", False, ("rr", "rte_mean_all", "rre_mean_all")),
+                                             ("inject_offset_", True, ("rte_mean_all", "rre_mean_all"))):
+                    try:
+                        inj = self._run(model, pairs, inject=True, offset=offset)
+                    except TypeError:  # a network without an init_pose argument
+                        break
+                    if not inj:
+                        break
+                    sc = score_estimates(output(inj), gt, prefix)
+                    res.update({prefix + k: sc[prefix + k] for k in keys})
         finally:
             model.train(was_training)
         return res
 
 
+def threshold_error(rte: float | None, rre: float | None) -> float:
+    """``rte / 2 m + rre / 5 deg``: a translation and a rotation error in units of their RR
+    thresholds (inf where either is missing)."""
+    return float("inf") if rte is None or rre is None else rte / RR_MAX_RTE_M + rre / RR_MAX_RRE_DEG
+
+
 def best_key(metrics: dict[str, Any]) -> tuple[float, float]:
     """Ordering of validation results: higher RR first, then the lower mean error over all pairs,
-    ``rte_mean_all / 2 m + rre_mean_all / 5 deg`` (each error in units of its RR threshold, so
-    that a checkpoint which trades rotation for translation does not win on RTE alone)."""
-    rte = metrics.get("rte_mean_all")
-    rre = metrics.get("rre_mean_all")
-    err = float("inf") if rte is None or rre is None else rte / RR_MAX_RTE_M + rre / RR_MAX_RRE_DEG
+    :func:`threshold_error` of ``rte_mean_all`` and ``rre_mean_all`` (so that a checkpoint which
+    trades rotation for translation does not win on RTE alone)."""
+    err = threshold_error(metrics.get("rte_mean_all"), metrics.get("rre_mean_all"))
     return (float(metrics.get("rr") or 0.0), -err)
 
 
