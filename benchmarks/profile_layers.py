@@ -71,6 +71,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import lidarreg  # noqa: E402
 import recipes  # noqa: E402
+from lidarreg.runtime import keep_freed_memory  # noqa: E402
 
 
 #: prefixes of the profiler ranges of the stages, of their parts (``--detail``) and of the
@@ -497,12 +498,15 @@ def main() -> int:
     ap.add_argument("--detail", action="store_true",
                     help="also split BAT (blocks, gathering) and every refiner level (cost volume, upconvs, MLP, head)")
     ap.add_argument("--markdown", action="store_true", help="caption and notes as markdown, for docs")
+    ap.add_argument("--plain", action="store_true",
+                    help="do not keep freed memory (lidarreg.runtime.keep_freed_memory, as the trainer does)")
     args = ap.parse_args()
     if args.batch < 1 or args.repeats < 1 or args.threads < 1:
         ap.error("--batch, --repeats and --threads must be >= 1")
     if args.half and args.cols is not None:
         ap.error("--half fixes the image size; leave out --cols")
     torch.set_num_threads(args.threads)
+    kept = False if args.plain else keep_freed_memory()
 
     def progress(msg: str) -> None:
         print(f"[profile_layers] {msg}", file=sys.stderr, flush=True)
@@ -527,7 +531,8 @@ def main() -> int:
 
     setup = (f"{args.model}, {s.height} x {s.width} image ({s.rows} rows), batch {args.batch}, "
              f"{label}; {args.threads} thread{'s' if args.threads > 1 else ''}, torch {torch.__version__}, "
-             f"{platform.machine()} CPU; medians of {args.repeats}")
+             f"{platform.machine()} CPU; medians of {args.repeats}"
+             + ("; malloc keeps freed memory (as the trainer)" if kept else "; malloc unchanged (--plain)"))
     rss = (f"peak resident set {rss_peak:.0f} MiB (resource.getrusage), "
            + (f"{rss_peak - rss_before:.0f} MiB above the resident set before the first run"
               if rss_before is not None else "no resident set before the runs to compare (not Linux)"))

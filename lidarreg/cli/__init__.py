@@ -10,6 +10,11 @@ collapse when another process holds a core. On two CPU cores, a training step of
 ``regformer_pp_kitti`` (64 x 1792, batch 1, 2 threads) took 0.89 s idle and 2.95 s with one
 core busy by default, against 0.92 s and 1.46 s with passive waiting (one thread, busy:
 1.35 s). It is read when torch loads, which for the CLI is after this module.
+
+Every command also lets ``malloc`` keep freed memory for reuse
+(:func:`lidarreg.runtime.keep_freed_memory`): large tensors then no longer come as fresh,
+zeroed pages from the kernel each time, which cost about a quarter of a training step and
+of a registration on the CPU.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from collections.abc import Sequence
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from . import bench, demo, evaluate, info, odometry, register, simulate, train  # noqa: F401  (register the commands)
+from ..runtime import keep_freed_memory
 from ._app import UserError, app, run, user_errors
 
 __all__ = ["UserError", "app", "main", "user_errors"]
@@ -28,6 +34,7 @@ __all__ = ["UserError", "app", "main", "user_errors"]
 @app.callback()
 def _root() -> None:
     """LiDAR point-cloud registration with RegFormer / RegFormer++ layers."""
+    keep_freed_memory()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

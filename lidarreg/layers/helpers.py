@@ -40,12 +40,12 @@ def masked_softmax(logits: Tensor, valid: Tensor, dim: int) -> Tensor:
         dim: the dimension to normalise over.
     """
     valid = valid.expand_as(logits)
-    x = logits.masked_fill(~valid, float("-inf"))
-    m = x.amax(dim, keepdim=True).detach()
-    m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
-    e = torch.exp(x - m)
-    s = e.sum(dim, keepdim=True)
-    return e / torch.where(s > 0, s, torch.ones_like(s))
+    some = valid.any(dim, keepdim=True)
+    # invalid entries at -inf get exp(-inf) = 0; a slice without a valid entry is evaluated
+    # at 0 (a uniform softmax) and zeroed, so that neither its weights nor its gradients
+    # are NaN. torch.softmax is one fused pass forward and one backward.
+    x = logits.masked_fill(~valid, float("-inf")).masked_fill_(~some, 0.0)
+    return torch.softmax(x, dim).masked_fill(~some, 0.0)
 
 
 class SharedMLP(nn.Sequential):
@@ -59,8 +59,15 @@ class SharedMLP(nn.Sequential):
     """
 
     def forward(self, x: Tensor) -> Tensor:  # noqa: D102
+        return self.forward_from(x, 0)
+
+    def forward_from(self, x: Tensor, start: int) -> Tensor:
+        """The layers ``start:`` only, on a (..., C) input (for a caller that evaluated the
+        first layers itself, e.g. an affine first layer before a gather)."""
         lead = x.shape[:-1]
-        y = super().forward(x.reshape(-1, x.shape[-1]))
+        y = x.reshape(-1, x.shape[-1])
+        for layer in list(self)[start:]:
+            y = layer(y)
         return y.view(*lead, y.shape[-1])
 
 

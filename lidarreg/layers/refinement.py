@@ -26,6 +26,7 @@ from __future__ import annotations
 from typing import NamedTuple, Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from lidarreg_ops import gather_points, window_select_k
@@ -114,7 +115,15 @@ class SetUpConv(nn.Module):
     Shapes (``forward``):
         coarse_xyz (B, hc, wc, 3), coarse_feat (B, hc, wc, Cc), coarse_mask (B, hc, wc) bool,
         fine_xyz (B, hf, wf, 3), fine_feat (B, hf, wf, Cf) or None, fine_mask (B, hf, wf) bool
-        -> (B, hf, wf, ``out_channels``), zero at invalid fine pixels.
+        -> (B, hf, wf, ``out_channels``), zero at invalid fine pixels. ``neighbours``
+        (optional, keyword): the (B, hf, wf, k) indices of :meth:`neighbours` when the caller
+        has them already (the refiner's two set upconvs of a level share one search).
+
+    The first Linear of MLP acts on ``g_j ⊕ (p_j - p_i)``, which is affine in the coarse
+    point and the fine point separately: it is evaluated once per coarse pixel
+    (``W [g_j, p_j] + b``) and once per fine pixel (``W_p p_i``), and the neighbourhoods
+    gather its output, not its input (the same function; the products on the
+    ``k x hf x wf`` rows were most of a set upconv's time).
     """
 
     def __init__(
@@ -164,7 +173,7 @@ class SetUpConv(nn.Module):
         return (hf // hc, wf // wc)
 
     def forward(self, coarse_xyz: Tensor, coarse_feat: Tensor, coarse_mask: Tensor, fine_xyz: Tensor,
-                fine_feat: Tensor | None, fine_mask: Tensor) -> Tensor:
+                fine_feat: Tensor | None, fine_mask: Tensor, *, neighbours: Tensor | None = None) -> Tensor:
         check_tensor(coarse_xyz, "coarse_xyz", "(B, hc, wc, 3)", ndim=4, last=3)
         B, hc, wc, _ = coarse_xyz.shape
         check_tensor(coarse_feat, "coarse_feat", f"({B}, {hc}, {wc}, {self.coarse_channels})", ndim=4)
@@ -191,25 +200,47 @@ class SetUpConv(nn.Module):
                                  f"got {tuple(fine_feat.shape)}")
         elif fine_feat is not None and fine_feat.shape[-1] != 0:
             raise ValueError(f"fine_feat must be None (fine_channels=0), got shape {tuple(fine_feat.shape)}")
-        sh, sw = self.resolve_stride((hc, wc), (hf, wf))
+        if neighbours is None:
+            neighbours = self.neighbours(coarse_xyz, coarse_mask, fine_xyz, fine_mask)
+        elif neighbours.shape != (B, hf, wf, self.k) or neighbours.dtype != torch.int64:
+            raise ValueError(f"neighbours must be int64 of shape ({B}, {hf}, {wf}, {self.k}) "
+                             f"(SetUpConv.neighbours), got {tuple(neighbours.shape)} {neighbours.dtype}")
 
-        xc = zero_invalid(coarse_xyz, coarse_mask)
-        gc = zero_invalid(coarse_feat, coarse_mask)
-        xf = zero_invalid(fine_xyz, fine_mask)
-        grid = pixel_grid(B, hf, wf, xf.device)
-        centers = torch.stack([(grid[..., 0] // sh).clamp(max=hc - 1), (grid[..., 1] // sw).clamp(max=wc - 1)], -1)
-        query = torch.where(fine_mask[..., None], xf.detach(), torch.full_like(xf, float("nan")))
-        idx, _ = window_select_k(xc.detach(), centers, query, kernel=self.kernel, k=self.k, max_dist=self.max_dist,
-                                 wrap=self.wrap, backend=self.backend)  # (B, hf, wf, k)
-        pj = gather_points(flatten_pixels(xc), idx)
-        gj = gather_points(flatten_pixels(gc), idx)
-        h = self.mlp(torch.cat([gj, pj - xf.unsqueeze(-2)], -1))  # (B, hf, wf, k, C)
-        nb = (idx >= 0).unsqueeze(-1)
+        # MLP(g_j ⊕ (p_j - p_i)): the first Linear is affine, so it runs on the coarse points
+        # before the gather (W [g_j, p_j] + b) and on the fine points (W_p p_i), instead of
+        # on every (point, neighbour) row
+        first = self.mlp[0]
+        cc = self.coarse_channels
+        coarse_in = torch.cat([zero_invalid(coarse_feat, coarse_mask), zero_invalid(coarse_xyz, coarse_mask)], -1)
+        y = F.linear(flatten_pixels(coarse_in), first.weight, first.bias)  # (B, hc * wc, m)
+        z = F.linear(zero_invalid(fine_xyz, fine_mask), -first.weight[:, cc:])  # -W_p p_i: (B, hf, wf, m)
+        h = self.mlp[1](gather_points(y, neighbours) + z.unsqueeze(-2))  # (B, hf, wf, k, m), in place
+        h = self.mlp.forward_from(h, 2)
+        nb = (neighbours >= 0).unsqueeze(-1)
         h = h.masked_fill(~nb, float("-inf")).amax(-2)
         h = torch.where(nb.any(-2), h, torch.zeros_like(h))
         if self.fine_channels:
             h = torch.cat([h, zero_invalid(fine_feat, fine_mask)], -1)
         return zero_invalid(self.mlp2(h), fine_mask)
+
+    def neighbours(self, coarse_xyz: Tensor, coarse_mask: Tensor, fine_xyz: Tensor, fine_mask: Tensor) -> Tensor:
+        """The coarse neighbours of every fine pixel: (B, hf, wf, k) flat indices ``row * wc + col``
+        into the coarse image, nearest first, -1 padded (all -1 at invalid fine pixels).
+
+        Depends on the positions only, so two set upconvs with the same window, ``k`` and
+        ``max_dist`` on the same images can share it (``forward(..., neighbours=...)``).
+        """
+        B, hc, wc, _ = coarse_xyz.shape
+        hf, wf = fine_xyz.shape[1:3]
+        sh, sw = self.resolve_stride((hc, wc), (hf, wf))
+        xc = zero_invalid(coarse_xyz, coarse_mask)
+        xf = zero_invalid(fine_xyz, fine_mask)
+        grid = pixel_grid(B, hf, wf, xf.device)
+        centers = torch.stack([(grid[..., 0] // sh).clamp(max=hc - 1), (grid[..., 1] // sw).clamp(max=wc - 1)], -1)
+        query = torch.where(fine_mask[..., None], xf.detach(), torch.full_like(xf, float("nan")))
+        idx, _ = window_select_k(xc.detach(), centers, query, kernel=self.kernel, k=self.k, max_dist=self.max_dist,
+                                 wrap=self.wrap, backend=self.backend)
+        return idx
 
 
 # -------------------------------------------------------------------------------- refiner
@@ -436,15 +467,18 @@ class PWCPoseRefiner(nn.Module):
             pixels = reproject(flatten_pixels(warped), row_elev, tgt.shape[1]).reshape(B, h, w, 2)
             # 3. attentive cost volume
             cv = self.cost[lv](src, tgt, warped, pixels)
-            # 4. set upconv of the coarser embedding (source frame)
-            up = self.upconv[lv](prev.xyz, prev_emb, prev.mask, src.xyz, src.feat, src.mask)
+            # 4. set upconv of the coarser embedding (source frame); the mask upconv searches
+            # the same neighbourhoods
+            nbrs = self.upconv[lv].neighbours(prev.xyz, prev.mask, src.xyz, src.mask)
+            up = self.upconv[lv](prev.xyz, prev_emb, prev.mask, src.xyz, src.feat, src.mask, neighbours=nbrs)
             # 5. motion embedding ME_l
             fs = zero_invalid(src.feat, src.mask)
             me = zero_invalid(self.embed[lv](torch.cat([cv, up, fs], -1)), src.mask)
             # 6. residual pose with the embedding mask, Eq. 16-17
             head_feat = fs
             if self.embedding_mask:
-                mup = self.mask_upconv[lv](prev.xyz, prev_logits, prev.mask, src.xyz, src.feat, src.mask)
+                mup = self.mask_upconv[lv](prev.xyz, prev_logits, prev.mask, src.xyz, src.feat, src.mask,
+                                           neighbours=nbrs)
                 head_feat = torch.cat([fs, mup], -1)
             dq, dt, logits = self.head[lv](me, head_feat, src.mask, return_logits=True)
             q, t = compose_qt(dq, dt, q, t)

@@ -300,6 +300,10 @@ class RuntimeConfig:
     """Mixed precision on CUDA: bf16 autocast, or fp16 autocast with a GradScaler; always off on CPU."""
     threads: Optional[int] = None
     """``torch.set_num_threads`` per process (None: torch's default)."""
+    keep_freed_memory: bool = True
+    """Let ``malloc`` reuse freed memory instead of mapping fresh pages for every large tensor
+    (:func:`lidarreg.runtime.keep_freed_memory`; process-wide, Linux with glibc): about a
+    quarter of a CPU training step. The process keeps its peak memory until it exits."""
     find_unused_parameters: bool = False
     """Passed to DistributedDataParallel (needed only for models with unused parameters)."""
 

@@ -43,6 +43,7 @@ import torch
 from torch import Tensor, nn
 
 from ..models.protocol import loss_total, model_sensor
+from ..runtime import keep_freed_memory
 from .config import ConfigError, TrainConfig, dump_config
 from .data import STREAM_MODEL, AugmentedPairs, StepSampler, build_pairs, collate, step_seed
 
@@ -271,6 +272,8 @@ class Trainer:
         self._setup_distributed()
         if rt.threads is not None:
             torch.set_num_threads(rt.threads)
+        if rt.keep_freed_memory:
+            keep_freed_memory()
         if rt.deterministic:
             os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
             torch.use_deterministic_algorithms(True, warn_only=True)
