@@ -284,3 +284,25 @@ def test_reproject_recovers_ring_pixels_of_real_points():
     assert torch.equal(rep[:, 1], torch.nonzero(m)[:, 1])
     bad = lidarreg.reproject(torch.tensor([[[float("nan"), 0.0, 0.0], [0.0, 0.0, 3.0]]]), img.row_elevation, 1792)
     assert bad.tolist() == [[[-1, -1], [-1, -1]]]
+
+
+def test_row_medians_of_rings_in_order_equal_those_of_shuffled_rings():
+    """The row of each laser and its median elevation do not depend on the point order:
+    rings stored one after another take a selection per ring, any other order a sort, and
+    both give the lower median, exactly (also for even counts, ties and empty ring ids)."""
+    from lidarreg.layers.projection import _rank_rings
+
+    gen = torch.Generator().manual_seed(3)
+    counts = torch.tensor([5, 1, 8, 2, 7, 4])
+    ring = torch.repeat_interleave(torch.tensor([0, 1, 3, 4, 6, 9]), counts)  # ids 2, 5, 7, 8 unused
+    elev = torch.randn(ring.numel(), generator=gen, dtype=torch.float64).mul(3).round(decimals=1)  # ties
+    elev += ring.double() * -2.5  # lasers at distinct heights, not in id order after the ties
+    rows, row_elev = _rank_rings(ring, elev, 8)
+    perm = torch.randperm(ring.numel(), generator=gen)
+    rows_p, row_elev_p = _rank_rings(ring[perm], elev[perm], 8)
+    assert torch.equal(rows_p, rows[perm])
+    assert torch.equal(row_elev_p.nan_to_num(-99.0), row_elev.nan_to_num(-99.0))
+    for r in ring.unique():
+        e = elev[ring == r].sort().values
+        assert row_elev[rows[ring == r][0]] == e[(e.numel() - 1) // 2]  # the lower median
+    assert torch.isnan(row_elev[6:]).all() and not torch.isnan(row_elev[:6]).any()

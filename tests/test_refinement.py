@@ -277,6 +277,39 @@ def test_set_upconv_matches_naive(explicit_stride):
                                                       fine.mask, (2, 3)), rtol=1e-10, atol=1e-12)
 
 
+def test_set_upconv_gradients_match_naive_and_neighbours_can_be_shared():
+    """The first Linear evaluated before the gather is the same function with the same
+    gradients (features, coarse points and every parameter); a search done once and passed
+    as ``neighbours`` gives the same output; a wrong one is refused."""
+    g = torch.Generator().manual_seed(5)
+    torch.manual_seed(5)
+    fine = tiny_level(2, 4, 12, 3, g)
+    coarse = tiny_level(2, 2, 4, 5, g)
+    m = SetUpConv(5, 3, kernel=(3, 3), k=3, max_dist=2.5, mlp=(8, 6), mlp2=(7,)).double()
+    feat = coarse.feat.clone().requires_grad_()
+    cxyz = coarse.xyz.clone().requires_grad_()
+    w = torch.randn(2, 4, 12, 7, generator=g, dtype=torch.float64)
+
+    def grads(fn):
+        m.zero_grad()
+        feat.grad = cxyz.grad = None
+        (fn() * w).sum().backward()
+        return [feat.grad.clone(), cxyz.grad.clone()] + [p.grad.clone() for p in m.parameters()]
+
+    got = grads(lambda: m(cxyz, feat, coarse.mask, fine.xyz, fine.feat, fine.mask))
+    ref = grads(lambda: naive_set_upconv(m, cxyz, feat, coarse.mask, fine.xyz, fine.feat, fine.mask, (2, 3)))
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    nbrs = m.neighbours(coarse.xyz, coarse.mask, fine.xyz, fine.mask)
+    assert nbrs.shape == (2, 4, 12, 3) and bool((nbrs[~fine.mask] == -1).all())
+    with torch.no_grad():
+        a = m(coarse.xyz, coarse.feat, coarse.mask, fine.xyz, fine.feat, fine.mask)
+        b = m(coarse.xyz, coarse.feat, coarse.mask, fine.xyz, fine.feat, fine.mask, neighbours=nbrs)
+    assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="neighbours must be int64 of shape"):
+        m(coarse.xyz, coarse.feat, coarse.mask, fine.xyz, fine.feat, fine.mask, neighbours=nbrs[..., :2])
+
+
 def test_set_upconv_gradcheck():
     g = torch.Generator().manual_seed(3)
     torch.manual_seed(3)

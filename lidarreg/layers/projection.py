@@ -56,9 +56,22 @@ class RingRecoveryError(ValueError):
     """The laser of each point could not be recovered from the order of the points."""
 
 
-def _laser_major_rings(p: torch.Tensor, max_rings: int | None) -> tuple[torch.Tensor | None, str]:
-    """Rings of points stored laser by laser (KITTI), or None and why not."""
-    az = torch.atan2(p[:, 1], p[:, 0])
+def _scan_angles(xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Float64 geometry of (N, 3) points, computed once per cloud: ``x`` (non-finite points
+    zeroed), ``finite`` (N,) bool, azimuth ``atan2(y, x)`` and elevation
+    ``atan2(z, hypot(x, y))`` in radians."""
+    finite = torch.isfinite(xyz).all(1)
+    x = torch.where(finite[:, None], xyz.double(), 0.0)
+    az = torch.atan2(x[:, 1], x[:, 0])
+    elev = torch.atan2(x[:, 2], torch.hypot(x[:, 0], x[:, 1]))
+    return x, finite, az, elev
+
+
+def _laser_major_rings(az: torch.Tensor, elev: torch.Tensor, max_rings: int | None) -> tuple[torch.Tensor | None, str]:
+    """Rings of points stored laser by laser (KITTI), or None and why not.
+
+    ``az``, ``elev``: (n,) azimuth and elevation (radians) of the usable points in scan order.
+    """
     step = torch.remainder(torch.diff(az) + math.pi, 2 * math.pi) - math.pi
     jumps = float((step.abs() > _MAX_JUMP).double().mean())
     if jumps > _MAX_JUMP_FRACTION:
@@ -71,43 +84,42 @@ def _laser_major_rings(p: torch.Tensor, max_rings: int | None) -> tuple[torch.Te
     r = r - r[0]
     count = int(r.max()) + 1
     if count > 1:
-        r = _refine_splits(p, r)
+        r = _refine_splits(elev, r)
     if max_rings is not None and not (max_rings / 2 <= count <= max_rings):
         return None, f"the azimuth makes {count} turns but the sensor has {max_rings} lasers"
     return r, ""
 
 
-def _refine_splits(p: torch.Tensor, r: torch.Tensor, reach: int = 4) -> torch.Tensor:
+def _refine_splits(elev: torch.Tensor, r: torch.Tensor, reach: int = 4) -> torch.Tensor:
     """Move each ring boundary to the largest elevation jump within ``reach`` points.
 
     The phase puts a boundary where the azimuth passes that of the first point, but
     every laser starts a few hundredths of a degree earlier or later; the true start
     of a laser is where the elevation jumps by a beam spacing.
     """
-    n = p.shape[0]
+    n = elev.shape[0]
     starts = torch.nonzero(torch.diff(r)).flatten() + 1  # first point of each new ring
-    elev = torch.atan2(p[:, 2], torch.hypot(p[:, 0], p[:, 1]))
     jump = torch.cat([elev.new_zeros(1), (torch.diff(elev)).abs()])  # jump[i]: between i-1 and i
-    offsets = torch.arange(-reach, reach + 1, device=p.device)
+    offsets = torch.arange(-reach, reach + 1, device=elev.device)
     cand = (starts[:, None] + offsets).clamp(1, n - 1)
     best = cand.gather(1, jump[cand].argmax(1, keepdim=True)).flatten()
     best = torch.cummax(best, 0).values  # keep the boundaries in order
-    return torch.searchsorted(best, torch.arange(n, device=p.device), right=True)
+    return torch.searchsorted(best, torch.arange(n, device=elev.device), right=True)
 
 
-def _firing_major_rings(x: torch.Tensor, usable: torch.Tensor, lasers: int) -> tuple[torch.Tensor | None, str]:
+def _firing_major_rings(az: torch.Tensor, usable: torch.Tensor, lasers: int) -> tuple[torch.Tensor | None, str]:
     """Rings of an organised cloud stored firing by firing (point i from laser i mod L)."""
-    n = x.shape[0]
+    n = az.shape[0]
     if n % lasers:
         return None, f"{n} points are not a whole number of {lasers}-laser firings"
-    az = torch.atan2(x[:, 1], x[:, 0]).reshape(-1, lasers)
+    az = az.reshape(-1, lasers)
     ok = usable.reshape(-1, lasers)
     ref = az[:, :1]
     spread = (torch.remainder(az - ref + math.pi, 2 * math.pi) - math.pi).abs()
     within = spread[ok & ok[:, :1]]
     if within.numel() == 0 or float(within.median()) > math.radians(1.0):
         return None, "the points of a firing do not share an azimuth"
-    return torch.arange(n, device=x.device) % lasers, ""
+    return torch.arange(n, device=az.device) % lasers, ""
 
 
 def recover_rings(xyz: torch.Tensor, max_rings: int | None = None) -> torch.Tensor:
@@ -145,20 +157,25 @@ def recover_rings(xyz: torch.Tensor, max_rings: int | None = None) -> torch.Tens
     """
     if xyz.dim() != 2 or xyz.shape[-1] < 3:
         raise ValueError(f"xyz must have shape (N, 3), got {tuple(xyz.shape)}")
-    x = xyz[:, :3].double()
-    usable = torch.isfinite(x).all(1) & (x[:, :2] != 0).any(1)
+    return _rings_from_order(_scan_angles(xyz[:, :3]), max_rings)
+
+
+def _rings_from_order(geometry: tuple, max_rings: int | None) -> torch.Tensor:
+    """:func:`recover_rings` on the :func:`_scan_angles` of a cloud."""
+    x, finite, az, elev = geometry
+    usable = finite & (x[:, :2] != 0).any(1)
     ring = torch.full((x.shape[0],), -1, dtype=torch.long, device=x.device)
     n = int(usable.sum())
     if n < 2:
         ring[usable] = 0
         return ring
-    r, why_laser = _laser_major_rings(x[usable], max_rings)
+    r, why_laser = _laser_major_rings(az[usable], elev[usable], max_rings)
     if r is not None:
         ring[usable] = r
         return ring
     why_firing = "the number of lasers (max_rings) is not known"
     if max_rings is not None:
-        r, why_firing = _firing_major_rings(torch.where(usable[:, None], x, 0.0), usable, max_rings)
+        r, why_firing = _firing_major_rings(az, usable, max_rings)
         if r is not None:
             return torch.where(usable, r, -1)
     raise RingRecoveryError(
@@ -243,10 +260,18 @@ def _rank_rings(ring: torch.Tensor, elev: torch.Tensor, height: int) -> tuple[to
     inverse = lookup[ring]
     if ids.numel() > height:
         raise RingRecoveryError(f"the scan has {ids.numel()} distinct rings but the image has only {height} rows")
-    # sort by (ring, elevation); the median of each group sits in its middle
-    order = torch.argsort(inverse.double() * 1e4 + (elev + 90.0))
     starts = torch.cumsum(counts, 0) - counts
-    med = elev[order[starts + (counts - 1) // 2]]
+    if ring.numel() < 2 or bool((inverse[1:] >= inverse[:-1]).all()):
+        # rings stored one after the other (recovered from a laser-by-laser scan order):
+        # each group is a slice; the lower median of each, by selection instead of a sort
+        pos = torch.arange(ring.numel(), device=ring.device) - starts[inverse]
+        table = elev.new_full((ids.numel(), int(counts.max())), math.nan)
+        table[inverse, pos] = elev
+        med = torch.nanmedian(table, dim=1).values
+    else:
+        # sort by (ring, elevation); the lower median of each group sits in its middle
+        order = torch.argsort(inverse.double() * 1e4 + (elev + 90.0))
+        med = elev[order[starts + (counts - 1) // 2]]
     rank = torch.empty_like(ids)
     rank[torch.argsort(-med, stable=True)] = torch.arange(ids.numel(), device=ring.device)
     row_elev[rank] = med
@@ -296,24 +321,21 @@ class RangeProjection(nn.Module):
         return f"sensor={s.name!r} ({s.height}x{s.width}, {s.fov_up:+.2f}/{s.fov_down:+.2f} deg), rows={self.rows or s.rows!r}"
 
     # ------------------------------------------------------------------ geometry
-    def _angles(self, xyz: torch.Tensor):
-        """Float64 geometry of (N, 3) points: squared range, azimuth column, elevation, codes."""
+    def _angles(self, geometry: tuple):
+        """Squared range, azimuth column, elevation (degrees) and reason codes of the
+        :func:`_scan_angles` of one cloud."""
         s = self.sensor
-        finite = torch.isfinite(xyz).all(1)
-        x = torch.where(finite[:, None], xyz.double(), 0.0)
+        x, finite, az, elev = geometry
         r2 = x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1]
         r2 = r2 + x[:, 2] * x[:, 2]
         rng = torch.sqrt(r2)
-        code = torch.full((xyz.shape[0],), _OK, dtype=torch.int8, device=xyz.device)
-        code[rng > s.max_range] = _RANGE
-        code[(r2 == 0) | (rng <= s.min_range)] = _ORIGIN
-        code[~finite] = _NONFINITE
-        az = torch.atan2(x[:, 1], x[:, 0])
+        code = torch.where(rng > s.max_range, _RANGE, _OK).to(torch.int8)
+        code = torch.where((r2 == 0) | (rng <= s.min_range), _ORIGIN, code)
+        code = torch.where(finite, code, _NONFINITE).to(torch.int8)
         col = torch.remainder(torch.floor(0.5 * (1.0 - az / math.pi) * s.width).long(), s.width)
-        elev = torch.rad2deg(torch.atan2(x[:, 2], torch.hypot(x[:, 0], x[:, 1])))
-        return r2, col, elev, code
+        return r2, col, torch.rad2deg(elev), code
 
-    def _ring_ids(self, pts: torch.Tensor, ring, strict: bool) -> torch.Tensor | None:
+    def _ring_ids(self, pts: torch.Tensor, geometry: tuple, ring, strict: bool) -> torch.Tensor | None:
         """Ring ids (N,) for one cloud, or None when they cannot be had (non-strict)."""
         if ring is None and self.ring_channel is not None:
             if pts.shape[1] <= self.ring_channel:
@@ -335,16 +357,16 @@ class RangeProjection(nn.Module):
                 raise ValueError("ring values must be >= 0 (or -1 for unknown)")
             return ring
         try:
-            return recover_rings(pts[:, :3], max_rings=self.sensor.height)
+            return _rings_from_order(geometry, max_rings=self.sensor.height)
         except RingRecoveryError:
             if strict:
                 raise
             return None
 
-    def _locate(self, pts: torch.Tensor, mode: str, ring: torch.Tensor | None):
+    def _locate(self, pts: torch.Tensor, geometry: tuple, mode: str, ring: torch.Tensor | None):
         """Pixel (row, col), scatter key and reason code of every point of one cloud."""
         s = self.sensor
-        r2, col, elev, code = self._angles(pts[:, :3])
+        r2, col, elev, code = self._angles(geometry)
         if mode == "elevation":
             row = torch.floor((s.fov_up - elev) / s.fov * s.height).long()
             code[(code == _OK) & ((row < 0) | (row >= s.height))] = _FOV
@@ -357,12 +379,12 @@ class RangeProjection(nn.Module):
             row[ok], row_elev = _rank_rings(ring[ok], elev[ok], s.height)
         return row, col, r2.float(), code, row_elev
 
-    def _mode_and_rings(self, clouds: list[torch.Tensor], rings: list) -> tuple[str, list]:
+    def _mode_and_rings(self, clouds: list[torch.Tensor], geometries: list, rings: list) -> tuple[str, list]:
         mode = self.rows or self.sensor.rows
         if mode == "elevation":
             return mode, [None] * len(clouds)
         strict = self.rows == "ring"
-        ids = [self._ring_ids(p, r, strict) for p, r in zip(clouds, rings)]
+        ids = [self._ring_ids(p, g, r, strict) for p, g, r in zip(clouds, geometries, rings)]
         if any(i is None for i in ids):
             warnings.warn(
                 f"RangeProjection({self.sensor.name}): the points carry no ring index and are not in scan "
@@ -386,8 +408,9 @@ class RangeProjection(nn.Module):
             a nearer one), ``(-1, -1)`` for dropped points.
         """
         pts = _as_tensor("points", points)
-        mode, ids = self._mode_and_rings([pts], [ring])
-        row, col, _, code, _ = self._locate(pts, mode, ids[0])
+        geometry = _scan_angles(pts[:, :3])
+        mode, ids = self._mode_and_rings([pts], [geometry], [ring])
+        row, col, _, code, _ = self._locate(pts, geometry, mode, ids[0])
         out = torch.stack([row, col], 1)
         out[code != _OK] = -1
         return out
@@ -437,10 +460,11 @@ class RangeProjection(nn.Module):
 
         s = self.sensor
         H, W = s.height, s.width
-        mode, ids = self._mode_and_rings(clouds, rings)
+        geometries = [_scan_angles(p[:, :3]) for p in clouds]
+        mode, ids = self._mode_and_rings(clouds, geometries, rings)
         cells, keys, codes, row_elevs = [], [], [], []
         for b, p in enumerate(clouds):
-            row, col, key, code, row_elev = self._locate(p, mode, ids[b])
+            row, col, key, code, row_elev = self._locate(p, geometries[b], mode, ids[b])
             cells.append(torch.where(code == _OK, b * H * W + row.clamp(min=0) * W + col, -1))
             keys.append(key)
             codes.append(code)
