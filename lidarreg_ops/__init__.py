@@ -8,6 +8,7 @@ implementations:
 | ``window_select_k`` | ``reference.window_select_k`` | C++/OpenMP kernel | CUDA kernel | ``None``, ``"reference"``, ``"cpu"``, ``"cuda"`` |
 | ``range_scatter`` | ``reference.range_scatter`` | C++/OpenMP kernel | CUDA kernel | ``None``, ``"reference"``, ``"cpu"``, ``"cuda"`` |
 | ``knn_points``, ``radius_search`` | ``reference.knn`` | none (``"cpu"`` runs scipy's cKDTree) | none (``"cuda"`` runs KeOps) | ``None``, ``"reference"``, ``"cpu"``, ``"cuda"``, ``"keops"`` |
+| ``neighbour_mlp_max`` | ``reference.neighbour_mlp_max`` | C++/OpenMP kernel (forward and backward) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``gather_points`` | none (the op is plain PyTorch) | none | none | none |
 
 The references (:mod:`lidarreg_ops.reference`) are plain PyTorch on any device: the
@@ -21,6 +22,7 @@ from ._backend import BACKENDS, BackendUnavailableError
 from ._build import LidarregOpsBuildWarning, build, cache_dir, ensure_loaded, extension_status
 from .gather import gather_points
 from .knn import knn_points, radius_search
+from .neighbour_mlp_max import neighbour_mlp_max
 from .range_scatter import range_scatter
 from .window_select_k import window_select_k
 
@@ -34,6 +36,7 @@ __all__ = [
     "extension_status",
     "gather_points",
     "knn_points",
+    "neighbour_mlp_max",
     "radius_search",
     "range_scatter",
     "window_select_k",

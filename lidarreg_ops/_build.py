@@ -53,6 +53,7 @@ _EXTENSIONS: dict[str, dict] = {
         "sources": [
             "window_select_k/window_select_k_cpu.cpp",
             "range_scatter/range_scatter_cpu.cpp",
+            "neighbour_mlp_max/neighbour_mlp_max_cpu.cpp",
         ],
         # no FP contraction: the kernels must round exactly like the reference
         "extra_cflags": ["-O3", "-fopenmp", "-ffp-contract=off"],

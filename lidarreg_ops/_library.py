@@ -18,6 +18,14 @@ LIB.define(
     "float max_dist2, bool wrap) -> (Tensor, Tensor)"
 )
 LIB.define("range_scatter(Tensor cell, Tensor key, int num_cells) -> Tensor")
+LIB.define(
+    "neighbour_mlp_max(Tensor points, Tensor centers, Tensor idx, Tensor[] weights_t, Tensor[] biases) "
+    "-> (Tensor, Tensor)"
+)
+LIB.define(
+    "neighbour_mlp_max_backward(Tensor points, Tensor centers, Tensor idx, Tensor arg, Tensor grad_out, "
+    "Tensor[] weights_t, Tensor[] biases) -> Tensor[]"
+)
 
 
 @torch.library.register_fake("lidarreg::window_select_k")
@@ -32,6 +40,20 @@ def _window_select_k_fake(ref, centers, query, kh, kw, k, max_dist2, wrap):
 @torch.library.register_fake("lidarreg::range_scatter")
 def _range_scatter_fake(cell, key, num_cells):
     return cell.new_empty((num_cells,), dtype=torch.long)
+
+
+@torch.library.register_fake("lidarreg::neighbour_mlp_max")
+def _neighbour_mlp_max_fake(points, centers, idx, weights_t, biases):
+    B, S, C = centers.shape[0], centers.shape[1], weights_t[-1].shape[1]
+    return points.new_empty((B, S, C)), idx.new_empty((B, S, C))
+
+
+@torch.library.register_fake("lidarreg::neighbour_mlp_max_backward")
+def _neighbour_mlp_max_backward_fake(points, centers, idx, arg, grad_out, weights_t, biases):
+    out = []
+    for w, b in zip(weights_t, biases):
+        out += [w.new_empty((w.shape[1], w.shape[0])), b.new_empty(b.shape)]
+    return out
 
 
 def has_kernel(op: str, device_type: str) -> bool:

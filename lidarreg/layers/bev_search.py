@@ -40,7 +40,7 @@ from torch import Tensor, nn
 
 from ..geometry import matrix_to_quat, quat_mul, quat_to_matrix
 from .checks import check_mask, check_tensor
-from .ground import ground_plane, level_rotation
+from .ground import GroundPlane, ground_plane, level_rotation
 
 __all__ = ["BEVPoseSearch", "BEVSearchOutput", "bev_structure_map"]
 
@@ -151,16 +151,25 @@ class BEVPoseSearch(nn.Module):
         src_level, tgt_level = tilt, torch.eye(3, device=R.device).expand_as(R)
         levelled = torch.zeros(B, dtype=torch.bool, device=R.device)
         height = torch.zeros(B, device=R.device)
+        same = src_xyz.shape == tgt_xyz.shape  # one call for both clouds (the same per cloud, fewer ops)
         if self.tilt == "ground":
-            gs, gt = ground_plane(src_xyz, src_mask), ground_plane(tgt_xyz, tgt_mask)
+            if same:
+                g = ground_plane(torch.cat([src_xyz, tgt_xyz]), torch.cat([src_mask, tgt_mask]))
+                gs, gt = (GroundPlane(*(v[:B] for v in g)), GroundPlane(*(v[B:] for v in g)))
+            else:
+                gs, gt = ground_plane(src_xyz, src_mask), ground_plane(tgt_xyz, tgt_mask)
             levelled = gs.valid & gt.valid
             src_level = torch.where(levelled[:, None, None], level_rotation(gs.normal), src_level)
             tgt_level = torch.where(levelled[:, None, None], level_rotation(gt.normal), tgt_level)
             height = torch.where(levelled, gt.height - gs.height, height)
         src = src_xyz.detach().float() @ src_level.transpose(1, 2)
         tgt = tgt_xyz.detach().float() @ tgt_level.transpose(1, 2)
-        smap = bev_structure_map(src, src_mask, cell=c, extent=self.extent, min_height=self.min_height)
-        tmap = bev_structure_map(tgt, tgt_mask, cell=c, extent=self.extent, min_height=self.min_height)
+        if same:
+            smap, tmap = bev_structure_map(torch.cat([src, tgt]), torch.cat([src_mask, tgt_mask]), cell=c,
+                                           extent=self.extent, min_height=self.min_height).split(B)
+        else:
+            smap = bev_structure_map(src, src_mask, cell=c, extent=self.extent, min_height=self.min_height)
+            tmap = bev_structure_map(tgt, tgt_mask, cell=c, extent=self.extent, min_height=self.min_height)
         G = smap.shape[-1]
         axis = (torch.arange(G, device=smap.device, dtype=torch.float32) + 0.5) * c - self.extent
         # rotate the source maps by every candidate yaw (nearest-cell resampling of the centres)

@@ -20,10 +20,11 @@ import torch
 from einops import rearrange
 from torch import Tensor, nn
 
-from lidarreg_ops import gather_points, window_select_k
+from lidarreg_ops import gather_points, neighbour_mlp_max, window_select_k
 
 from .checks import check_mask, check_tensor, to_pair
 from .masks import mask_from_xyz
+from .helpers import SharedMLP
 
 __all__ = ["KernelPatchEmbedding"]
 
@@ -39,6 +40,11 @@ class KernelPatchEmbedding(nn.Module):
     2. ``g = MLP(p_idx - p_c [⊕ f_idx])`` for each neighbour (shared MLP: Linear
        [+ norm] + ReLU per layer);
     3. ``feat[i, j] = max`` of ``g`` over the valid neighbours.
+
+    Without a norm layer, steps 2-3 are one fused op (:func:`lidarreg_ops.neighbour_mlp_max`:
+    a C++ kernel that evaluates the MLP per neighbour and keeps only the maximum, for the
+    forward and for the weights' gradients; the plain-PyTorch reference where the kernel
+    cannot run or ``xyz`` needs a gradient).
 
     A centre is valid iff its pixel is; invalid centres (and valid centres that found no
     neighbour, e.g. a point exactly at the origin) get zero features.
@@ -107,15 +113,18 @@ class KernelPatchEmbedding(nn.Module):
         self.out_dim = widths[-1]
         self.wrap_columns = bool(wrap_columns)
         self.backend = backend
+        #: Linear + ReLU layers only: steps 2-3 run fused (lidarreg_ops.neighbour_mlp_max)
+        self.fused = norm_layer is None
         layers: list[nn.Module] = []
         c_in = 3 + in_features
         for c_out in widths:
             layers.append(nn.Linear(c_in, c_out))
             if norm_layer is not None:
                 layers.append(norm_layer(c_out))
-            layers.append(nn.ReLU())
+            layers.append(nn.ReLU(inplace=True))
             c_in = c_out
-        self.mlp = nn.Sequential(*layers)
+        # on (n, C) rows, so that the in-place activations act on the products' own outputs
+        self.mlp = SharedMLP(*layers)
 
     def extra_repr(self) -> str:
         return (
@@ -184,14 +193,20 @@ class KernelPatchEmbedding(nn.Module):
         )
         # only valid centres take neighbours
         idx = idx.masked_fill(~center_mask.unsqueeze(-1), -1)  # (B, h, w, k)
-        nb_valid = idx >= 0
-
-        nb_xyz = gather_points(rearrange(ref, "b h w c -> b (h w) c"), idx)  # (B, h, w, k, 3)
-        rel = nb_xyz - center_xyz.unsqueeze(-2)
+        points = rearrange(ref, "b h w c -> b (h w) c")
         if self.in_features > 0:
             feats = torch.where(m, features, torch.zeros((), dtype=features.dtype, device=features.device))
-            nb_feat = gather_points(rearrange(feats, "b h w c -> b (h w) c"), idx)
-            rel = torch.cat([rel, nb_feat.to(rel.dtype)], dim=-1)
+            points = torch.cat([points, rearrange(feats, "b h w c -> b (h w) c").to(ref.dtype)], -1)
+        if self.fused:
+            # Linear + ReLU layers: the fused op (no (B, h, w, k, C) activations in memory)
+            linears = [layer for layer in self.mlp if isinstance(layer, nn.Linear)]
+            feat = neighbour_mlp_max(points, center_xyz.reshape(B, h * w, 3), idx.reshape(B, h * w, self.k),
+                                     [lin.weight for lin in linears], [lin.bias for lin in linears],
+                                     backend="reference" if self.backend == "reference" else None)
+            return feat.reshape(B, h, w, -1), center_xyz, center_mask
+        nb_valid = idx >= 0
+        nb = gather_points(points, idx)  # (B, h, w, k, 3 + F)
+        rel = torch.cat([nb[..., :3] - center_xyz.unsqueeze(-2), nb[..., 3:]], dim=-1)
         g = self.mlp(rel)  # (B, h, w, k, C)
         g = g.masked_fill(~nb_valid.unsqueeze(-1), float("-inf"))
         feat = g.amax(dim=-2)

@@ -102,12 +102,13 @@ def ground_plane(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, r_min: float =
         coef, count = fit(design, z0, (has & (res.abs() < band)).float(), coef)
     # then to the mean of each cell's points near the plane: the lowest point of a cell lies
     # below the road by its noise, the mean does not
-    flat_lin = batch * G * G + ij[..., 0] * G + ij[..., 1]
+    pts, pts_batch = p[ok], batch[ok]  # the points within the ring of cells, in order
     for _ in range(2):
-        plane = p[..., 0] * coef[:, None, 0] + p[..., 1] * coef[:, None, 1] + coef[:, None, 2]
-        near = ok & ((p[..., 2] - plane).abs() < _FINAL_BAND)
+        c = coef[pts_batch]
+        plane = pts[:, 0] * c[:, 0] + pts[:, 1] * c[:, 1] + c[:, 2]
+        near = (pts[:, 2] - plane).abs() < _FINAL_BAND
         sums = torch.zeros(B * G * G, 4, device=p.device).index_add_(
-            0, flat_lin[near], torch.cat([p[near], torch.ones(int(near.sum()), 1, device=p.device)], 1))
+            0, lin[near], torch.cat([pts[near], torch.ones(int(near.sum()), 1, device=p.device)], 1))
         sums = sums.view(B, G * G, 4)
         n_pts = sums[..., 3]
         mean = sums[..., :3] / n_pts.clamp_min(1.0)[..., None]

@@ -150,7 +150,10 @@ def window_partition(x: Tensor, window_size: Size2) -> Tensor:
         shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
         raise ValueError(f"x must have shape (B, H, W, C), got {shape}")
     _check_divisible(x.shape[1], x.shape[2], (wh, ww), "x", tuple(x.shape))
-    return rearrange(x, "b (nh wh) (nw ww) c -> (b nh nw) (wh ww) c", wh=wh, ww=ww)
+    B, H, W, C = x.shape
+    nh, nw = H // wh, W // ww
+    # b (nh wh) (nw ww) c -> (b nh nw) (wh ww) c
+    return x.reshape(B, nh, wh, nw, ww, C).permute(0, 1, 3, 2, 4, 5).reshape(B * nh * nw, wh * ww, C)
 
 
 def window_reverse(windows: Tensor, window_size: Size2, H: int, W: int) -> Tensor:
@@ -175,7 +178,9 @@ def window_reverse(windows: Tensor, window_size: Size2, H: int, W: int) -> Tenso
             f"windows of shape {tuple(windows.shape)} do not match window_size {(wh, ww)} "
             f"and image (H, W) = ({H}, {W}): expected (B * nW, wh * ww, C) = (B * {nh * nw}, {wh * ww}, C)"
         )
-    return rearrange(windows, "(b nh nw) (wh ww) c -> b (nh wh) (nw ww) c", nh=nh, nw=nw, wh=wh, ww=ww)
+    B, C = windows.shape[0] // (nh * nw), windows.shape[2]
+    # (b nh nw) (wh ww) c -> b (nh wh) (nw ww) c
+    return windows.reshape(B, nh, nw, wh, ww, C).permute(0, 1, 3, 2, 4, 5).reshape(B, H, W, C)
 
 
 # --------------------------------------------------------------------------- #

@@ -145,7 +145,7 @@ class WindowAttention(nn.Module):
         """``(heads, N, N)`` bias of Eq. 5."""
         n = self.window_size[0] * self.window_size[1]
         bias = self.relative_position_bias_table[self.relative_position_index.reshape(-1)]
-        return rearrange(bias, "(i j) h -> h i j", i=n, j=n)
+        return bias.view(n, n, -1).permute(2, 0, 1)  # (i j) h -> h i j
 
     def forward(self, x: Tensor, context: Tensor | None = None, attn_mask: Tensor | None = None) -> Tensor:
         n = self.window_size[0] * self.window_size[1]
@@ -154,14 +154,16 @@ class WindowAttention(nn.Module):
         kv_in = x if context is None else context
         if kv_in.shape != x.shape:
             raise ValueError(f"context must have the shape of x {tuple(x.shape)}, got {tuple(kv_in.shape)}")
-        q = rearrange(self.q(x), "b n (h d) -> b h n d", h=self.num_heads)
-        k, v = rearrange(self.kv(kv_in), "b n (two h d) -> two b h n d", two=2, h=self.num_heads)
+        b, h = x.shape[0], self.num_heads
+        # (plain views: einops' per-call overhead was a tenth of a registration on the CPU)
+        q = self.q(x).view(b, n, h, -1).transpose(1, 2)  # b n (h d) -> b h n d
+        k, v = self.kv(kv_in).view(b, n, 2, h, -1).permute(2, 0, 3, 1, 4).unbind(0)  # -> two b h n d
         bias = self.relative_position_bias().to(q.dtype).unsqueeze(0)  # (1, heads, N, N)
         mask = bias if attn_mask is None else attn_mask + bias
         out = F.scaled_dot_product_attention(
             q, k, v, attn_mask=mask, dropout_p=self.attn_drop if self.training else 0.0, scale=self.scale
         )
-        out = rearrange(out, "b h n d -> b n (h d)")
+        out = out.transpose(1, 2).reshape(b, n, -1)  # b h n d -> b n (h d)
         return self.proj_drop(self.proj(out))
 
 

@@ -118,8 +118,8 @@ def _as_points(x: Any, device: Any) -> Any:
 def register(model: nn.Module, source: Any, target: Any) -> Any:
     """Register one pair with any protocol model: the (4, 4) pose mapping ``source`` into ``target``'s frame.
 
-    The model runs in eval mode without gradients (its mode is restored after) on a batch of
-    one pair; numpy inputs become float32 tensors on the model's device.
+    The model runs in eval mode without gradients (the mode of every module is restored
+    after) on a batch of one pair; numpy inputs become float32 tensors on the model's device.
 
     Args:
         model: a network following the protocol (see the module docstring).
@@ -132,14 +132,18 @@ def register(model: nn.Module, source: Any, target: Any) -> Any:
     import torch
 
     device = model_device(model)
-    was_training = model.training
-    model.eval()
+    modules = list(model.modules())
+    modes = [m.training for m in modules]
+    if any(modes):  # (switching a network of hundreds of modules costs milliseconds: only when needed)
+        model.eval()
     try:
         with torch.no_grad():
             out = model([_as_points(source, device)], [_as_points(target, device)])
             T = out.transform[0]
     finally:
-        model.train(was_training)
+        if any(modes):
+            for m, mode in zip(modules, modes):
+                m.training = mode
     if isinstance(source, np.ndarray):
         return T.double().cpu().numpy()
     return T.to(source.device) if isinstance(source, torch.Tensor) else T
