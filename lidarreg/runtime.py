@@ -10,7 +10,7 @@ again: on a two-core x86_64 CPU that halved the speed of the refiner's matrix pr
 training step of ``regformer_pp_kitti``.
 
 :func:`keep_freed_memory` makes ``malloc`` serve all blocks from its heap and keep freed
-memory for reuse (``mallopt(M_MMAP_MAX, 0)``, ``mallopt(M_TRIM_THRESHOLD, ...)``). The
+memory for reuse (``mallopt(M_MMAP_MAX, 0)``, ``mallopt(M_TRIM_THRESHOLD, -1)``). The
 process then holds on to its peak memory until it exits, which is what a training run or a
 registration command wants, and a library imported into a larger program should not decide
 alone: so it is not done on ``import lidarreg``. The ``lidarreg`` commands and
@@ -36,8 +36,11 @@ __all__ = ["keep_freed_memory", "keeps_freed_memory"]
 # glibc <malloc.h>
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
-#: free memory at the top of the heap kept before any is returned to the system (bytes)
-_TRIM_THRESHOLD = 1 << 30
+#: -1: never return free memory at the top of the heap to the system (glibc's "disables
+#: trimming completely"). A finite threshold is not enough: the backward of a training step
+#: frees more than a gigabyte of activations at once, which would all be returned, and the
+#: next step would fault its pages in again.
+_TRIM_THRESHOLD = -1
 
 _applied = False
 

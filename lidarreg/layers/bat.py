@@ -24,7 +24,7 @@ from torch.utils.checkpoint import checkpoint as _checkpoint
 from lidarreg_ops import gather_points, knn_points
 
 from .checks import Size2, check_image, check_image_mask, check_tensor, valid_mask
-from .helpers import flatten_image, masked_knn, masked_softmax, zero_invalid
+from .helpers import SharedMLP, flatten_image, masked_knn, masked_softmax, zero_invalid
 from .swin import PointSwinBlock, drop_path_rates
 
 __all__ = ["AllToAllGathering", "BATOutput", "BijectiveAssociation", "neighbor_mean_features"]
@@ -69,14 +69,14 @@ def neighbor_mean_features(xyz: Tensor, feat: Tensor, mask: Tensor, k: int, *, b
     return zero_invalid(mean, mask)
 
 
-def _mlp(widths: Sequence[int], c_in: int, last_act: bool) -> nn.Sequential:
+def _mlp(widths: Sequence[int], c_in: int, last_act: bool) -> SharedMLP:
     layers: list[nn.Module] = []
     for i, c_out in enumerate(widths):
         layers.append(nn.Linear(c_in, c_out))
         if i < len(widths) - 1 or last_act:
-            layers.append(nn.ReLU())
+            layers.append(nn.ReLU(inplace=True))
         c_in = c_out
-    return nn.Sequential(*layers)
+    return SharedMLP(*layers)
 
 
 # --------------------------------------------------------------------------- #
@@ -292,9 +292,7 @@ class AllToAllGathering(nn.Module):
         nsim = ns @ nt.transpose(1, 2)  # (B, c, m)  neighbour similarity
         pair = torch.stack([dist, nsim, s], dim=-1)  # (B, c, m, 3)
         h = src_part.unsqueeze(2) + tgt_part.unsqueeze(1) + F.linear(pair, w_pair)  # (B, c, m, c1)
-        for layer in list(self.mlp1)[1:]:
-            h = layer(h)
-        L = h  # (B, c, m, out)  Eq. 10
+        L = self.mlp1.forward_from(self.mlp1[1](h), 2)  # (B, c, m, out)  Eq. 10 (ReLU in place on h)
         logits = self.mlp2(L)
         w = masked_softmax(logits, tgt_mask[:, None, :, None], dim=2)  # all-zero where no valid target
         return (L * w).sum(dim=2)  # Eq. 11
@@ -319,9 +317,7 @@ class AllToAllGathering(nn.Module):
         nsim = (ns.unsqueeze(2) * gather_points(nt, idx)).sum(-1)
         pair = torch.stack([dist, nsim, s], dim=-1)  # (B, c, k, 3)
         h = src_part.unsqueeze(2) + gather_points(tgt_part, idx) + F.linear(pair, w_pair)
-        for layer in list(self.mlp1)[1:]:
-            h = layer(h)
-        L = h  # (B, c, k, out)  Eq. 10
+        L = self.mlp1.forward_from(self.mlp1[1](h), 2)  # (B, c, k, out)  Eq. 10 (ReLU in place on h)
         logits = self.mlp2(L)
         w = masked_softmax(logits, (idx >= 0).unsqueeze(-1), dim=2)  # 0 at padding
         return (L * w).sum(dim=2)  # Eq. 11 over the k nearest

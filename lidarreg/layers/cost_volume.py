@@ -590,8 +590,7 @@ class FlowEmbedding3DFlow(_CostVolumeAssociation):
         """``c_i`` of a chunk of sources against all ``m`` targets: ``(B, c, out)``."""
         dist = _safe_norm(xt.unsqueeze(1) - xs.unsqueeze(2))  # (B, c, m, 1)
         h = src_part.unsqueeze(2) + tgt_part.unsqueeze(1) + F.linear(dist, w_dist)  # (B, c, m, c1)
-        for layer in list(self.mlp1)[1:]:
-            h = layer(h)
+        h = self.mlp1.forward_from(self.mlp1[1](h), 2)  # the first activation in place on h
         ea = ea_src.unsqueeze(2) + ea_tgt.unsqueeze(1) + F.linear(dist, a_dist)
         for layer in list(self.enc_a)[1:]:
             ea = layer(ea)

@@ -39,13 +39,16 @@ def masked_softmax(logits: Tensor, valid: Tensor, dim: int) -> Tensor:
         valid: bool, broadcastable to ``logits``.
         dim: the dimension to normalise over.
     """
-    valid = valid.expand_as(logits)
     some = valid.any(dim, keepdim=True)
     # invalid entries at -inf get exp(-inf) = 0; a slice without a valid entry is evaluated
-    # at 0 (a uniform softmax) and zeroed, so that neither its weights nor its gradients
-    # are NaN. torch.softmax is one fused pass forward and one backward.
-    x = logits.masked_fill(~valid, float("-inf")).masked_fill_(~some, 0.0)
-    return torch.softmax(x, dim).masked_fill(~some, 0.0)
+    # at its zeroed logits (a uniform softmax) and zeroed after, so that neither its weights
+    # nor its gradients are NaN. torch.softmax is one fused pass forward and one backward;
+    # the masks are combined on their own (broadcast) shape, not on the logits'.
+    x = logits.masked_fill(~valid & some, float("-inf"))
+    # on the CPU, where asking costs no device sync, skip the passes for empty slices if there are none
+    if logits.device.type == "cpu" and bool(some.all()):
+        return torch.softmax(x, dim)
+    return torch.softmax(x.masked_fill(~some, 0.0), dim).masked_fill(~some, 0.0)
 
 
 class SharedMLP(nn.Sequential):

@@ -214,11 +214,13 @@ class SetUpConv(nn.Module):
         coarse_in = torch.cat([zero_invalid(coarse_feat, coarse_mask), zero_invalid(coarse_xyz, coarse_mask)], -1)
         y = F.linear(flatten_pixels(coarse_in), first.weight, first.bias)  # (B, hc * wc, m)
         z = F.linear(zero_invalid(fine_xyz, fine_mask), -first.weight[:, cc:])  # -W_p p_i: (B, hf, wf, m)
-        h = self.mlp[1](gather_points(y, neighbours) + z.unsqueeze(-2))  # (B, hf, wf, k, m), in place
-        h = self.mlp.forward_from(h, 2)
-        nb = (neighbours >= 0).unsqueeze(-1)
-        h = h.masked_fill(~nb, float("-inf")).amax(-2)
-        h = torch.where(nb.any(-2), h, torch.zeros_like(h))
+        # empty slots repeat the first valid neighbour: the max over the slots is then the max over
+        # the valid neighbours, with no masking pass (and their gradients add up to the same)
+        nb = neighbours >= 0
+        first = neighbours.gather(-1, nb.to(torch.uint8).argmax(-1, keepdim=True))
+        h = self.mlp[1](gather_points(y, torch.where(nb, neighbours, first)) + z.unsqueeze(-2))  # in place
+        h = self.mlp.forward_from(h, 2).amax(-2)  # (B, hf, wf, C)
+        h = torch.where(nb.any(-1, keepdim=True), h, torch.zeros((), dtype=h.dtype, device=h.device))
         if self.fine_channels:
             h = torch.cat([h, zero_invalid(fine_feat, fine_mask)], -1)
         return zero_invalid(self.mlp2(h), fine_mask)
