@@ -37,7 +37,7 @@ from lidarreg_ops import gather_points, window_select_k
 
 from .bat import DEFAULT_MEMORY_BUDGET, BATOutput
 from .checks import check_distance, check_image, check_image_mask, check_positive_int, check_tensor, check_widths, to_pair
-from .helpers import flatten_image, flatten_pixels, make_mlp, masked_knn, masked_softmax, pixel_grid, zero_invalid
+from .helpers import ValidRows, flatten_image, make_mlp, masked_knn, masked_softmax, pixel_grid, zero_invalid
 from .pyramid import PyramidLevel
 
 __all__ = ["POSITION_CHANNELS", "AttentiveCostVolume", "FlowEmbedding3DFlow", "PWCLOCostVolume", "position_encoding"]
@@ -216,20 +216,26 @@ class AttentiveCostVolume(nn.Module):
         self._check(source, target, warped_xyz, pixels)
         valid = source.mask
         B, h, w, _ = source.xyz.shape
+        n_target = target.xyz.shape[1] * target.xyz.shape[2]
         fs = zero_invalid(source.feat, valid)
         pw = zero_invalid(warped_xyz, valid)
         xt = zero_invalid(target.xyz, target.mask)
         ft = zero_invalid(target.feat, target.mask)
+        # the per-neighbour MLPs run on the rows of the valid source pixels only (the output is
+        # zero at the others)
+        rows = ValidRows(valid)
+        pw_v, fs_v = rows.take(pw), rows.take(fs)  # (n, 3), (n, C)
 
         # (a) point-to-patch: warped source point -> window of the target image
         idx_t, _ = self._target_neighbours(valid, target, warped_xyz, pixels)  # (B, h, w, kt)
-        qk = gather_points(flatten_pixels(xt), idx_t)  # (B, h, w, kt, 3)
-        gk = gather_points(flatten_pixels(ft), idx_t)  # (B, h, w, kt, Ct)
-        e = position_encoding(pw.unsqueeze(-2), qk)
-        fi = fs.unsqueeze(-2).expand(*idx_t.shape, fs.shape[-1])
-        hk = self.mlp1(torch.cat([e, fi, gk], -1))  # (B, h, w, kt, C)
+        idx_t = rows.neighbours(idx_t, n_target)  # (n, kt)
+        qk = rows.gather(xt, idx_t)  # (n, kt, 3)
+        gk = rows.gather(ft, idx_t)  # (n, kt, Ct)
+        e = position_encoding(pw_v.unsqueeze(-2), qk)
+        fi = fs_v.unsqueeze(-2).expand(*idx_t.shape, fs_v.shape[-1])
+        hk = self.mlp1(torch.cat([e, fi, gk], -1))  # (n, kt, C)
         a = masked_softmax(self.attn_a(torch.cat([self.enc_a(e), hk], -1)), (idx_t >= 0).unsqueeze(-1), dim=-2)
-        cost = zero_invalid((a * hk).sum(-2), valid)  # (B, h, w, C)
+        cost = rows.scatter((a * hk).sum(-2))  # (B, h, w, C)
 
         # (b) patch-to-patch: aggregate the costs of the source neighbours
         xs = zero_invalid(source.xyz, valid)
@@ -237,12 +243,13 @@ class AttentiveCostVolume(nn.Module):
         idx_s, _ = window_select_k(xs.detach(), pixel_grid(B, h, w, xs.device), query, kernel=self.kernel_source,
                                    k=self.k_source, max_dist=self.max_dist_source, wrap=self.wrap,
                                    backend=self.backend)  # (B, h, w, ks)
-        pj = gather_points(flatten_pixels(pw), idx_s)  # warped neighbours: same distances as in the source
-        cj = gather_points(flatten_pixels(cost), idx_s)  # (B, h, w, ks, C)
-        e = position_encoding(pw.unsqueeze(-2), pj)
-        fi = fs.unsqueeze(-2).expand(*idx_s.shape, fs.shape[-1])
+        idx_s = rows.neighbours(idx_s, h * w)  # (n, ks)
+        pj = rows.gather(pw, idx_s)  # warped neighbours: same distances as in the source
+        cj = rows.gather(cost, idx_s)  # (n, ks, C)
+        e = position_encoding(pw_v.unsqueeze(-2), pj)
+        fi = fs_v.unsqueeze(-2).expand(*idx_s.shape, fs_v.shape[-1])
         b = masked_softmax(self.attn_b(torch.cat([self.enc_b(e), fi, cj], -1)), (idx_s >= 0).unsqueeze(-1), dim=-2)
-        return zero_invalid((b * cj).sum(-2), valid)
+        return rows.scatter((b * cj).sum(-2))
 
 
 # --------------------------------------------------------------------------- #

@@ -14,9 +14,10 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
-from lidarreg_ops import knn_points
+from lidarreg_ops import gather_points, knn_points
 
 __all__ = [
+    "ValidRows",
     "flatten_image",
     "flatten_pixels",
     "SharedMLP",
@@ -109,6 +110,42 @@ def flatten_pixels(x: Tensor) -> Tensor:
 def flatten_image(xyz: Tensor, feat: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """An image level as a point set: ``(xyz (B, n, 3), feat (B, n, C), mask (B, n))``, ``n = h * w``."""
     return flatten_pixels(xyz), flatten_pixels(feat), mask.reshape(mask.shape[0], -1)
+
+
+class ValidRows:
+    """The valid pixels of a (B, h, w) mask as rows of the flattened batch, for layers that
+    compute per-neighbour MLPs on the valid pixels only (the others would be zeroed anyway).
+
+    ``rows``: (n,) int64 indices into ``B * h * w``. :meth:`take` selects them from a
+    (B, h, w, ...) tensor, :meth:`neighbours` turns per-image neighbour indices (-1 padded)
+    into indices into the flattened batch of the neighbour image, :meth:`gather` reads
+    neighbour rows, :meth:`scatter` writes (n, C) results back into a zero (B, h, w, C) image.
+    All differentiable where their inputs are (``index_select`` / ``index_copy``).
+    """
+
+    def __init__(self, mask: Tensor) -> None:
+        self.shape = tuple(mask.shape)
+        self.rows = mask.reshape(-1).nonzero().squeeze(1)
+
+    def take(self, x: Tensor) -> Tensor:
+        """(B, h, w, *rest) -> (n, *rest)."""
+        return x.reshape(-1, *x.shape[3:]).index_select(0, self.rows)
+
+    def neighbours(self, idx: Tensor, pixels_per_image: int) -> Tensor:
+        """(B, h, w, k) indices into each image's ``pixels_per_image`` pixels -> (n, k) into the batch."""
+        offset = torch.arange(idx.shape[0], device=idx.device).view(-1, 1, 1, 1) * pixels_per_image
+        return self.take(torch.where(idx >= 0, idx + offset, -1))
+
+    @staticmethod
+    def gather(table: Tensor, idx: Tensor) -> Tensor:
+        """Rows of a (B, m, C) or (B * m, C) table at (n, k) batch indices -> (n, k, C), 0 at -1."""
+        flat = table.reshape(1, -1, table.shape[-1])
+        return gather_points(flat, idx.unsqueeze(0)).squeeze(0)
+
+    def scatter(self, values: Tensor) -> Tensor:
+        """(n, C) values of the valid pixels -> (B, h, w, C), exactly 0 elsewhere."""
+        out = values.new_zeros(self.shape[0] * self.shape[1] * self.shape[2], values.shape[-1])
+        return out.index_copy(0, self.rows, values).view(*self.shape, values.shape[-1])
 
 
 def pixel_grid(B: int, h: int, w: int, device: torch.device | str) -> Tensor:

@@ -29,12 +29,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lidarreg_ops import gather_points, window_select_k
+from lidarreg_ops import window_select_k
 
 from ..geometry import compose_qt, quat_rotate
 from .checks import check_distance, check_positive_int, check_tensor, check_widths, to_pair
 from .cost_volume import AttentiveCostVolume
-from .helpers import flatten_pixels, make_mlp, pixel_grid, zero_invalid
+from .helpers import ValidRows, flatten_pixels, make_mlp, pixel_grid, zero_invalid
 from .pose import PoseHead
 from .projection import reproject
 from .pyramid import PyramidLevel
@@ -213,14 +213,16 @@ class SetUpConv(nn.Module):
         cc = self.coarse_channels
         coarse_in = torch.cat([zero_invalid(coarse_feat, coarse_mask), zero_invalid(coarse_xyz, coarse_mask)], -1)
         y = F.linear(flatten_pixels(coarse_in), first.weight, first.bias)  # (B, hc * wc, m)
-        z = F.linear(zero_invalid(fine_xyz, fine_mask), -first.weight[:, cc:])  # -W_p p_i: (B, hf, wf, m)
+        rows = ValidRows(fine_mask)  # the neighbourhoods of the valid fine pixels only
+        z = F.linear(rows.take(fine_xyz), -first.weight[:, cc:])  # -W_p p_i: (n, m)
+        nbrs = rows.neighbours(neighbours, hc * wc)  # (n, k)
         # empty slots repeat the first valid neighbour: the max over the slots is then the max over
         # the valid neighbours, with no masking pass (and their gradients add up to the same)
-        nb = neighbours >= 0
-        first = neighbours.gather(-1, nb.to(torch.uint8).argmax(-1, keepdim=True))
-        h = self.mlp[1](gather_points(y, torch.where(nb, neighbours, first)) + z.unsqueeze(-2))  # in place
-        h = self.mlp.forward_from(h, 2).amax(-2)  # (B, hf, wf, C)
-        h = torch.where(nb.any(-1, keepdim=True), h, torch.zeros((), dtype=h.dtype, device=h.device))
+        nb = nbrs >= 0
+        first = nbrs.gather(-1, nb.to(torch.uint8).argmax(-1, keepdim=True))
+        h = self.mlp[1](rows.gather(y, torch.where(nb, nbrs, first)) + z.unsqueeze(-2))  # (n, k, m), in place
+        h = self.mlp.forward_from(h, 2).amax(-2)  # (n, C)
+        h = rows.scatter(torch.where(nb.any(-1, keepdim=True), h, torch.zeros((), dtype=h.dtype, device=h.device)))
         if self.fine_channels:
             h = torch.cat([h, zero_invalid(fine_feat, fine_mask)], -1)
         return zero_invalid(self.mlp2(h), fine_mask)
