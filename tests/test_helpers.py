@@ -64,3 +64,23 @@ def test_keep_freed_memory_is_process_wide_and_changes_no_result():
         assert not sys.platform.startswith("linux") or "glibc" not in " ".join(__import__("platform").libc_ver())
         pytest.skip("malloc keeps freed memory on Linux with glibc only")
     assert out == ["False", "True", "True", "True", "True"]
+
+
+def test_thin_linear_is_linear_with_the_same_gradients():
+    from lidarreg.layers.helpers import ThinLinear, thin_linear
+
+    torch.manual_seed(0)
+    x = torch.randn(7, 5, 10, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(6, 10, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(6, dtype=torch.float64, requires_grad=True)
+    g = torch.randn(7, 5, 6, dtype=torch.float64)
+    got = torch.autograd.grad((thin_linear(x, w, b) * g).sum(), (x, w, b))
+    ref = torch.autograd.grad((torch.nn.functional.linear(x, w, b) * g).sum(), (x, w, b))
+    for a, r in zip(got, ref):
+        torch.testing.assert_close(a, r, rtol=1e-12, atol=1e-12)
+    (gw,) = torch.autograd.grad((thin_linear(x.detach(), w) * g).sum(), (w,))  # no bias, no input gradient
+    torch.testing.assert_close(gw, ref[1])
+    assert torch.autograd.gradcheck(thin_linear, (x[:2, :2], w, b))
+    layer = ThinLinear(10, 6)
+    assert isinstance(layer, torch.nn.Linear) and set(layer.state_dict()) == {"weight", "bias"}
+    assert make_mlp(10, (4,))[0].__class__ is ThinLinear and make_mlp(64, (4,))[0].__class__ is torch.nn.Linear

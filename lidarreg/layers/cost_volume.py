@@ -37,7 +37,8 @@ from lidarreg_ops import gather_points, window_select_k
 
 from .bat import DEFAULT_MEMORY_BUDGET, BATOutput
 from .checks import check_distance, check_image, check_image_mask, check_positive_int, check_tensor, check_widths, to_pair
-from .helpers import ValidRows, flatten_image, make_mlp, masked_knn, masked_softmax, pixel_grid, zero_invalid
+from .helpers import (ValidRows, flatten_image, make_mlp, masked_knn, masked_softmax, pixel_grid, thin_linear,
+                      zero_invalid)
 from .pyramid import PyramidLevel
 
 __all__ = ["POSITION_CHANNELS", "AttentiveCostVolume", "FlowEmbedding3DFlow", "PWCLOCostVolume", "position_encoding"]
@@ -596,9 +597,9 @@ class FlowEmbedding3DFlow(_CostVolumeAssociation):
                w_dist: Tensor, a_dist: Tensor, tm: Tensor) -> Tensor:
         """``c_i`` of a chunk of sources against all ``m`` targets: ``(B, c, out)``."""
         dist = _safe_norm(xt.unsqueeze(1) - xs.unsqueeze(2))  # (B, c, m, 1)
-        h = src_part.unsqueeze(2) + tgt_part.unsqueeze(1) + F.linear(dist, w_dist)  # (B, c, m, c1)
+        h = src_part.unsqueeze(2) + tgt_part.unsqueeze(1) + thin_linear(dist, w_dist)  # (B, c, m, c1)
         h = self.mlp1.forward_from(self.mlp1[1](h), 2)  # the first activation in place on h
-        ea = ea_src.unsqueeze(2) + ea_tgt.unsqueeze(1) + F.linear(dist, a_dist)
+        ea = ea_src.unsqueeze(2) + ea_tgt.unsqueeze(1) + thin_linear(dist, a_dist)
         for layer in list(self.enc_a)[1:]:
             ea = layer(ea)
         logits = self.attn_a(torch.cat([ea, h], -1))  # (B, c, m, out)

@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from lidarreg_ops import gather_points, knn_points
@@ -21,6 +22,8 @@ __all__ = [
     "flatten_image",
     "flatten_pixels",
     "SharedMLP",
+    "ThinLinear",
+    "thin_linear",
     "make_mlp",
     "masked_knn",
     "masked_softmax",
@@ -50,6 +53,47 @@ def masked_softmax(logits: Tensor, valid: Tensor, dim: int) -> Tensor:
     if logits.device.type == "cpu" and bool(some.all()):
         return torch.softmax(x, dim)
     return torch.softmax(x.masked_fill(~some, 0.0), dim).masked_fill(~some, 0.0)
+
+
+#: input channels up to which :func:`thin_linear` computes the weight gradient as ``(x^T g)^T``
+THIN_INPUT = 16
+
+
+class _ThinLinear(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:  # noqa: D102
+        ctx.save_for_backward(x, weight)
+        ctx.has_bias = bias is not None
+        return F.linear(x, weight, bias)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):  # noqa: D102
+        x, weight = ctx.saved_tensors
+        g2 = grad.reshape(-1, grad.shape[-1])
+        gx = grad.matmul(weight) if ctx.needs_input_grad[0] else None
+        gw = (x.reshape(-1, x.shape[-1]).t() @ g2).t() if ctx.needs_input_grad[1] else None
+        gb = g2.sum(0) if ctx.has_bias and ctx.needs_input_grad[2] else None
+        return gx, gw, gb
+
+
+def thin_linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+    """``F.linear`` for few input channels (positions, distances): the same function and
+    gradients, with the weight gradient computed as ``(x^T g)^T`` on the CPU.
+
+    Autograd's ``g^T x`` of a (n, out) gradient with an (n, 3..10) input runs at a few
+    GFLOP/s in MKL, the transposed product 3-4x faster (a (130190, 10) input with 64
+    outputs: 24 against 6 ms on two cores).
+    """
+    if weight.shape[1] <= THIN_INPUT and x.device.type == "cpu" and torch.is_grad_enabled() and weight.requires_grad:
+        return _ThinLinear.apply(x, weight, bias)
+    return F.linear(x, weight, bias)
+
+
+class ThinLinear(nn.Linear):
+    """``nn.Linear`` (same parameters and state dict) evaluated by :func:`thin_linear`."""
+
+    def forward(self, x: Tensor) -> Tensor:  # noqa: D102
+        return thin_linear(x, self.weight, self.bias)
 
 
 class SharedMLP(nn.Sequential):
@@ -90,7 +134,7 @@ def make_mlp(in_channels: int, widths: Sequence[int], *, last_activation: bool =
     layers: list[nn.Module] = []
     c = in_channels
     for i, w in enumerate(widths):
-        layers.append(nn.Linear(c, w))
+        layers.append(ThinLinear(c, w) if c <= THIN_INPUT else nn.Linear(c, w))
         if last_activation or i < len(widths) - 1:
             layers.append(nn.LeakyReLU(negative_slope, inplace=True))
         c = w

@@ -34,7 +34,7 @@ from lidarreg_ops import window_select_k
 from ..geometry import compose_qt, quat_rotate
 from .checks import check_distance, check_positive_int, check_tensor, check_widths, to_pair
 from .cost_volume import AttentiveCostVolume
-from .helpers import ValidRows, flatten_pixels, make_mlp, pixel_grid, zero_invalid
+from .helpers import ValidRows, flatten_pixels, make_mlp, pixel_grid, thin_linear, zero_invalid
 from .pose import PoseHead
 from .projection import reproject
 from .pyramid import PyramidLevel
@@ -214,7 +214,7 @@ class SetUpConv(nn.Module):
         coarse_in = torch.cat([zero_invalid(coarse_feat, coarse_mask), zero_invalid(coarse_xyz, coarse_mask)], -1)
         y = F.linear(flatten_pixels(coarse_in), first.weight, first.bias)  # (B, hc * wc, m)
         rows = ValidRows(fine_mask)  # the neighbourhoods of the valid fine pixels only
-        z = F.linear(rows.take(fine_xyz), -first.weight[:, cc:])  # -W_p p_i: (n, m)
+        z = thin_linear(rows.take(fine_xyz), -first.weight[:, cc:])  # -W_p p_i: (n, m)
         nbrs = rows.neighbours(neighbours, hc * wc)  # (n, k)
         # empty slots repeat the first valid neighbour: the max over the slots is then the max over
         # the valid neighbours, with no masking pass (and their gradients add up to the same)
