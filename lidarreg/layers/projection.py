@@ -76,7 +76,9 @@ def _laser_major_rings(az: torch.Tensor, elev: torch.Tensor, max_rings: int | No
     jumps = float((step.abs() > _MAX_JUMP).double().mean())
     if jumps > _MAX_JUMP_FRACTION:
         return None, f"{100 * jumps:.1f}% of consecutive points are more than 5 degrees apart in azimuth"
-    direction = 1.0 if float(step.median()) >= 0 else -1.0
+    # the sign of the (lower) median step, without a selection: s_m >= 0 for m = (n - 1) // 2
+    # exactly when at most m steps are negative
+    direction = 1.0 if int((step < 0).sum()) <= (step.numel() - 1) // 2 else -1.0
     phase = torch.cat([step.new_zeros(1), torch.cumsum(step * direction, 0)])
     # a laser's points are contiguous: once the phase has crossed a turn, points that
     # jitter back across it stay in the new ring (cummax keeps the rings monotone)
@@ -165,13 +167,13 @@ def _rings_from_order(geometry: tuple, max_rings: int | None) -> torch.Tensor:
     x, finite, az, elev = geometry
     usable = finite & (x[:, :2] != 0).any(1)
     ring = torch.full((x.shape[0],), -1, dtype=torch.long, device=x.device)
-    n = int(usable.sum())
-    if n < 2:
-        ring[usable] = 0
+    sel = usable.nonzero().squeeze(1)  # (one search for the three selections below)
+    if sel.numel() < 2:
+        ring[sel] = 0
         return ring
-    r, why_laser = _laser_major_rings(az[usable], elev[usable], max_rings)
+    r, why_laser = _laser_major_rings(az.index_select(0, sel), elev.index_select(0, sel), max_rings)
     if r is not None:
-        ring[usable] = r
+        ring[sel] = r
         return ring
     why_firing = "the number of lasers (max_rings) is not known"
     if max_rings is not None:
@@ -257,14 +259,14 @@ def _rank_rings(ring: torch.Tensor, elev: torch.Tensor, height: int) -> tuple[to
     ids = torch.nonzero(present).flatten()
     counts = present[ids]
     lookup = torch.cumsum(present > 0, 0) - 1
-    inverse = lookup[ring]
+    inverse = lookup.index_select(0, ring)
     if ids.numel() > height:
         raise RingRecoveryError(f"the scan has {ids.numel()} distinct rings but the image has only {height} rows")
     starts = torch.cumsum(counts, 0) - counts
     if ring.numel() < 2 or bool((inverse[1:] >= inverse[:-1]).all()):
         # rings stored one after the other (recovered from a laser-by-laser scan order):
         # each group is a slice; the lower median of each, by selection instead of a sort
-        pos = torch.arange(ring.numel(), device=ring.device) - starts[inverse]
+        pos = torch.arange(ring.numel(), device=ring.device) - starts.index_select(0, inverse)
         table = elev.new_full((ids.numel(), int(counts.max())), math.nan)
         table[inverse, pos] = elev
         med = torch.nanmedian(table, dim=1).values
@@ -275,7 +277,7 @@ def _rank_rings(ring: torch.Tensor, elev: torch.Tensor, height: int) -> tuple[to
     rank = torch.empty_like(ids)
     rank[torch.argsort(-med, stable=True)] = torch.arange(ids.numel(), device=ring.device)
     row_elev[rank] = med
-    return rank[inverse], row_elev
+    return rank.index_select(0, inverse), row_elev
 
 
 class RangeProjection(nn.Module):
@@ -373,10 +375,10 @@ class RangeProjection(nn.Module):
             centres = s.fov_up - (torch.arange(s.height, dtype=torch.float64, device=pts.device) + 0.5) * s.fov / s.height
             row_elev = centres
         else:
-            code[(code == _OK) & (ring < 0)] = _FOV
-            ok = code == _OK
+            code = torch.where((code == _OK) & (ring < 0), _FOV, code).to(torch.int8)
+            ok = (code == _OK).nonzero().squeeze(1)
             row = torch.full_like(col, -1)
-            row[ok], row_elev = _rank_rings(ring[ok], elev[ok], s.height)
+            row[ok], row_elev = _rank_rings(ring.index_select(0, ok), elev.index_select(0, ok), s.height)
         return row, col, r2.float(), code, row_elev
 
     def _mode_and_rings(self, clouds: list[torch.Tensor], geometries: list, rings: list) -> tuple[str, list]:
@@ -472,15 +474,11 @@ class RangeProjection(nn.Module):
         cell = torch.cat(cells)
         winner = range_scatter(cell, torch.cat(keys), B * H * W, backend=self.backend)
         offsets = torch.tensor([0] + [p.shape[0] for p in clouds], device=device).cumsum(0)
-        batch_of_pixel = torch.arange(B, device=device).repeat_interleave(H * W)
         filled = winner >= 0
-        allpts = torch.cat([p.to(dtype) for p in clouds])
-        if allpts.shape[0] == 0:
-            gathered = allpts.new_zeros((B * H * W, ncol))
-        else:
-            gathered = allpts[winner.clamp(min=0)]
-            gathered = torch.where(filled[:, None], gathered, torch.zeros((), dtype=dtype, device=device))
-        index = torch.where(filled, winner - offsets[batch_of_pixel], -1)
+        # the points and one zero row that the empty pixels read
+        table = torch.cat([p.to(dtype) for p in clouds] + [torch.zeros(1, ncol, dtype=dtype, device=device)])
+        gathered = table.index_select(0, torch.where(filled, winner, table.shape[0] - 1))
+        index = torch.where(filled.view(B, H * W), winner.view(B, H * W) - offsets[:B, None], -1)
 
         stats = []
         for b, code in enumerate(codes):
