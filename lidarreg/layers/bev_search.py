@@ -71,8 +71,9 @@ def bev_structure_map(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, extent: f
     ij = torch.floor((p[..., :2] + extent) / cell).long()
     ok = mask & (ij >= 0).all(-1) & (ij < G).all(-1) & torch.isfinite(p).all(-1)
     batch = torch.arange(B, device=p.device)[:, None].expand_as(ok)
-    lin = (batch * G * G + ij[..., 0] * G + ij[..., 1])[ok]
-    z = p[..., 2][ok]
+    sel = ok.reshape(-1).nonzero().squeeze(1)
+    lin = (batch * G * G + ij[..., 0] * G + ij[..., 1]).reshape(-1).index_select(0, sel)
+    z = p[..., 2].reshape(-1).index_select(0, sel)
     hi = torch.full((B * G * G,), -math.inf, device=p.device).scatter_reduce(0, lin, z, "amax")
     lo = torch.full((B * G * G,), math.inf, device=p.device).scatter_reduce(0, lin, z, "amin")
     return ((hi - lo) > min_height).float().view(B, G, G)
@@ -183,8 +184,9 @@ class BEVPoseSearch(nn.Module):
         rj = torch.floor((yr + self.extent) / c).long()
         inside = (ri >= 0) & (ri < G) & (rj >= 0) & (rj < G)
         k = (b_idx[:, None] * Y + torch.arange(Y, device=smap.device)[None]).expand_as(ri)
-        rotated = torch.zeros(B * Y * G * G, device=smap.device)
-        rotated[(k * G * G + ri * G + rj)[inside]] = 1.0
+        rotated = torch.zeros(B * Y * G * G + 1, device=smap.device)  # the last cell takes what falls outside
+        rotated[torch.where(inside, k * G * G + ri * G + rj, B * Y * G * G)] = 1.0
+        rotated = rotated[:-1]
         # correlate every rotated source map with its target map over the shifts, one pair at a
         # time (a grouped convolution takes a slow path on the CPU: 220x slower for two pairs)
         target = F.pad(tmap[:, None], (S, S, S, S))  # (B, 1, G + 2S, G + 2S)

@@ -77,8 +77,10 @@ def ground_plane(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, r_min: float =
     ok = mask & (r >= r_min) & (r < r_max) & torch.isfinite(p).all(-1)
     ij = torch.floor((p[..., :2] + r_max) / cell).long().clamp(0, G - 1)
     batch = torch.arange(B, device=p.device)[:, None].expand_as(ok)
-    lin = (batch * G * G + ij[..., 0] * G + ij[..., 1])[ok]
-    z = torch.full((B * G * G,), math.inf, device=p.device).scatter_reduce(0, lin, p[..., 2][ok], "amin")
+    sel = ok.reshape(-1).nonzero().squeeze(1)  # the points within the ring of cells, in order
+    lin = (batch * G * G + ij[..., 0] * G + ij[..., 1]).reshape(-1).index_select(0, sel)
+    pts, pts_batch = p.reshape(-1, 3).index_select(0, sel), batch.reshape(-1).index_select(0, sel)
+    z = torch.full((B * G * G,), math.inf, device=p.device).scatter_reduce(0, lin, pts[:, 2], "amin")
     z = z.view(B, G * G)
     has = torch.isfinite(z)
     axis = (torch.arange(G, device=p.device, dtype=torch.float32) + 0.5) * cell - r_max
@@ -102,13 +104,13 @@ def ground_plane(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, r_min: float =
         coef, count = fit(design, z0, (has & (res.abs() < band)).float(), coef)
     # then to the mean of each cell's points near the plane: the lowest point of a cell lies
     # below the road by its noise, the mean does not
-    pts, pts_batch = p[ok], batch[ok]  # the points within the ring of cells, in order
     for _ in range(2):
-        c = coef[pts_batch]
+        c = coef.index_select(0, pts_batch)
         plane = pts[:, 0] * c[:, 0] + pts[:, 1] * c[:, 1] + c[:, 2]
-        near = (pts[:, 2] - plane).abs() < _FINAL_BAND
+        near = ((pts[:, 2] - plane).abs() < _FINAL_BAND).nonzero().squeeze(1)
         sums = torch.zeros(B * G * G, 4, device=p.device).index_add_(
-            0, lin[near], torch.cat([pts[near], torch.ones(int(near.sum()), 1, device=p.device)], 1))
+            0, lin.index_select(0, near),
+            torch.cat([pts.index_select(0, near), torch.ones(near.numel(), 1, device=p.device)], 1))
         sums = sums.view(B, G * G, 4)
         n_pts = sums[..., 3]
         mean = sums[..., :3] / n_pts.clamp_min(1.0)[..., None]
