@@ -451,6 +451,12 @@ def _dist2_block(query: torch.Tensor, ref: torch.Tensor, idx: torch.Tensor) -> t
     return torch.where(valid, d, zero).to(query.dtype)
 
 
+#: searches of at most this many (query, reference) pairs run the reference (all pairs at once)
+#: when no backend is named: for the coarse tokens of BAT (4 x 112 x 112 pairs) cKDTree's
+#: set-up costs milliseconds, the brute force a fraction of one
+SMALL_SEARCH = 1 << 18
+
+
 def _run(op, query, ref, k, r2, ref_lengths, query_lengths, backend, memory_budget):
     q3, r3, rl, ql, batched, device = _prepare(query, ref, ref_lengths, query_lengths)
     name = resolve_backend(op, backend, device, _available, KNN_BACKENDS)
@@ -458,6 +464,8 @@ def _run(op, query, ref, k, r2, ref_lengths, query_lengths, backend, memory_budg
         raise BackendUnavailableError(f"{op}: backend='keops' runs on cpu or cuda tensors, got {device}")
     B, N, _ = q3.shape
     M = r3.shape[1]
+    if backend is None and name == "cpu" and B * N * M <= SMALL_SEARCH:
+        name = "reference"  # the same neighbours; building trees costs more than comparing all pairs
     if B == 0 or N == 0 or M == 0:
         idx = torch.full((B, N, k), -1, dtype=torch.int64, device=device)
     else:

@@ -77,6 +77,14 @@ def _masked_logsumexp(x: Tensor, mask: Tensor, dim: int) -> Tensor:
     return (total.clamp_min(torch.finfo(x.dtype).tiny).log() + peak).squeeze(dim)
 
 
+def _logsumexp_of_masked(x: Tensor, dim: int) -> Tensor:
+    """:func:`_masked_logsumexp` of an ``x`` that holds ``-inf`` exactly at the masked entries
+    (the Sinkhorn iterations mask their kernel once instead of at every reduction)."""
+    peak = torch.nan_to_num(x.detach().amax(dim=dim, keepdim=True), nan=0.0, posinf=0.0, neginf=0.0)
+    total = (x - peak).exp().sum(dim=dim, keepdim=True)
+    return (total.clamp_min(torch.finfo(x.dtype).tiny).log() + peak).squeeze(dim)
+
+
 def _sinkhorn(
     cost: Tensor, src_weight: Tensor, tgt_weight: Tensor, eps: float | Tensor, iters: int
 ) -> tuple[Tensor, Tensor]:
@@ -88,9 +96,10 @@ def _sinkhorn(
     log_a = torch.where(src_valid, src_weight, torch.ones_like(src_weight)).log()
     log_b = torch.where(tgt_valid, tgt_weight, torch.ones_like(tgt_weight)).log()
     log_u = torch.zeros_like(log_a)  # u0 = 1 (Alg. 1, line 3)
+    masked_k = log_k.masked_fill(~pair, float("-inf"))  # masked once for all iterations
     for _ in range(iters):
-        log_v = log_b - _masked_logsumexp(log_k + log_u[:, :, None], pair, dim=1)  # v = gamma / K^T u
-        log_u = log_a - _masked_logsumexp(log_k + log_v[:, None, :], pair, dim=2)  # u = gamma / K v
+        log_v = log_b - _logsumexp_of_masked(masked_k + log_u[:, :, None], dim=1)  # v = gamma / K^T u
+        log_u = log_a - _logsumexp_of_masked(masked_k + log_v[:, None, :], dim=2)  # u = gamma / K v
     return log_u[:, :, None] + log_k + log_v[:, None, :], pair
 
 
