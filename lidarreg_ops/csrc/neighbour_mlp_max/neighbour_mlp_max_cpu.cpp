@@ -6,8 +6,8 @@
 //   out[b, s, c] = max_j a_j[c]  (0 without a valid slot), arg[b, s, c] = the first slot of the max
 // The per-neighbour activations are never stored: the backward recomputes the MLP for the
 // slots that won a channel and back-propagates into the parameters only.
-// Weights come transposed, (in, out) row-major, so that the products vectorise over the outputs
-// without reassociating any sum.
+// Weights come transposed, (in, out) row-major (the op's interface); the kernels read them in
+// nn.Linear's (out, in) layout.
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 #include <torch/types.h>
@@ -61,36 +61,66 @@ void check_inputs(const at::Tensor& points, const at::Tensor& centers, const at:
               "neighbour_mlp_max: idx must be an int64 CPU tensor (B, S, k)");
 }
 
-// the input row of a neighbour
-inline void input_row(const float* pt, const float* c, int64_t D, float* x) {
-  x[0] = pt[0] - c[0];
-  x[1] = pt[1] - c[1];
-  x[2] = pt[2] - c[2];
-  for (int64_t i = 3; i < D; ++i) x[i] = pt[i];
+// The K neighbour slots of one centre are evaluated together, channel-major ([channel][slot]),
+// so that every multiply-add runs over the slots (contiguous, vectorised); invalid slots are
+// computed too and ignored by the max. Sums run over the inputs in order from the bias, as
+// a row-by-row evaluation would.
+
+// the inputs of the K slots of centre (b, s): x[d * K + j]
+inline void gather_inputs(const float* P, int64_t N, int64_t D, const float* c, const int64_t* slots, int64_t K,
+                          float* x) {
+  for (int64_t j = 0; j < K; ++j) {
+    const int64_t p = slots[j];
+    if (p < 0) {
+      for (int64_t d = 0; d < D; ++d) x[d * K + j] = 0.f;
+      continue;
+    }
+    const float* pt = P + p * D;
+    x[0 * K + j] = pt[0] - c[0];
+    x[1 * K + j] = pt[1] - c[1];
+    x[2 * K + j] = pt[2] - c[2];
+    for (int64_t d = 3; d < D; ++d) x[d * K + j] = pt[d];
+  }
 }
 
-// forward of one row; z holds every layer's pre-activation (layer after layer), a the
-// activations; returns the pointer to the last activation
-inline const float* forward_row(const Net& n, const float* x, float* z, float* a) {
+// forward of the K slots: z and a hold every layer's pre-activations and activations,
+// layer after layer ([channel][slot]); returns the last activations
+inline const float* forward_slots(const Net& n, const std::vector<const float*>& w, const float* x, int64_t K,
+                                  float* z, float* a) {
   const float* in = x;
   int64_t off = 0;
-  for (size_t l = 0; l < n.wt.size(); ++l) {
+  for (size_t l = 0; l < w.size(); ++l) {
     const int64_t ni = n.width[l], no = n.width[l + 1];
-    float* zl = z + off;
-    float* al = a + off;
-    const float* bl = n.b[l];
-    for (int64_t o = 0; o < no; ++o) zl[o] = bl[o];
-    const float* w = n.wt[l];
-    for (int64_t i = 0; i < ni; ++i) {
-      const float v = in[i];
-      const float* wi = w + i * no;
-      for (int64_t o = 0; o < no; ++o) zl[o] += wi[o] * v;
+    const float* W = w[l];  // (no, ni), nn.Linear layout
+    for (int64_t o = 0; o < no; ++o) {
+      float* __restrict zo = z + (off + o) * K;
+      float* __restrict ao = a + (off + o) * K;
+      const float bo = n.b[l][o];
+      for (int64_t j = 0; j < K; ++j) zo[j] = bo;
+      for (int64_t i = 0; i < ni; ++i) {
+        const float wv = W[o * ni + i];
+        const float* __restrict ai = in + i * K;
+        for (int64_t j = 0; j < K; ++j) zo[j] += wv * ai[j];
+      }
+      for (int64_t j = 0; j < K; ++j) ao[j] = zo[j] > 0.f ? zo[j] : 0.f;
     }
-    for (int64_t o = 0; o < no; ++o) al[o] = zl[o] > 0.f ? zl[o] : 0.f;
-    in = al;
+    in = a + off * K;
     off += no;
   }
   return in;
+}
+
+void check_slots(const int64_t* I, int64_t count, int64_t N) {
+  int64_t bad = 0;
+  for (int64_t i = 0; i < count; ++i) bad |= (I[i] < -1) | (I[i] >= N);
+  TORCH_CHECK(!bad, "neighbour_mlp_max: idx values must be in [-1, ", N, ")");
+}
+
+// the weights in nn.Linear layout (out, in), from the transposed ones the op receives
+std::vector<at::Tensor> linear_layout(const std::vector<at::Tensor>& wt) {
+  std::vector<at::Tensor> w;
+  for (const auto& t : wt) w.push_back(t.t().contiguous());
+  return w;
 }
 
 }  // namespace
@@ -103,6 +133,9 @@ std::tuple<at::Tensor, at::Tensor> neighbour_mlp_max_cpu(const at::Tensor& point
   const int64_t B = points.size(0), N = points.size(1), D = points.size(2);
   const int64_t S = centers.size(1), K = idx.size(2);
   const Net net = make_net(D, wt, bs);
+  const auto wl = linear_layout(wt);
+  std::vector<const float*> w;
+  for (const auto& t : wl) w.push_back(t.data_ptr<float>());
   const int64_t C = net.width.back();
   const auto pts = points.contiguous();
   const auto cen = centers.contiguous();
@@ -112,31 +145,34 @@ std::tuple<at::Tensor, at::Tensor> neighbour_mlp_max_cpu(const at::Tensor& point
   const float* P = pts.data_ptr<float>();
   const float* Cn = cen.data_ptr<float>();
   const int64_t* I = ix.data_ptr<int64_t>();
+  check_slots(I, B * S * K, N);
   float* O = out.data_ptr<float>();
   int64_t* A = arg.data_ptr<int64_t>();
-  at::parallel_for(0, B * S, 64, [&](int64_t begin, int64_t end) {
-    std::vector<float> x(D), z(net.total), a(net.total), best(C);
+  at::parallel_for(0, B * S, 16, [&](int64_t begin, int64_t end) {
+    std::vector<float> x(D * K), z(net.total * K), a(net.total * K);
     for (int64_t bs_ = begin; bs_ < end; ++bs_) {
       const int64_t b = bs_ / S;
-      const float* c = Cn + bs_ * 3;
       const int64_t* slots = I + bs_ * K;
+      bool any = false;
+      for (int64_t j = 0; j < K; ++j) any = any || slots[j] >= 0;
+      if (!any) continue;  // out 0, arg -1
+      gather_inputs(P + b * N * D, N, D, Cn + bs_ * 3, slots, K, x.data());
+      const float* last = forward_slots(net, w, x.data(), K, z.data(), a.data());
+      float* out_row = O + bs_ * C;
       int64_t* arg_row = A + bs_ * C;
-      for (int64_t o = 0; o < C; ++o) best[o] = -std::numeric_limits<float>::infinity();
-      for (int64_t j = 0; j < K; ++j) {
-        const int64_t p = slots[j];
-        if (p < 0) continue;
-        TORCH_CHECK(p < N, "neighbour_mlp_max: idx values must be in [-1, ", N, ")");
-        input_row(P + (b * N + p) * D, c, D, x.data());
-        const float* last = forward_row(net, x.data(), z.data(), a.data());
-        for (int64_t o = 0; o < C; ++o) {
-          if (last[o] > best[o]) {
-            best[o] = last[o];
-            arg_row[o] = j;
+      for (int64_t o = 0; o < C; ++o) {
+        const float* lo = last + o * K;
+        float best = -std::numeric_limits<float>::infinity();
+        int64_t arg_o = -1;
+        for (int64_t j = 0; j < K; ++j) {
+          if (slots[j] >= 0 && lo[j] > best) {
+            best = lo[j];
+            arg_o = j;
           }
         }
+        out_row[o] = best;
+        arg_row[o] = arg_o;
       }
-      float* out_row = O + bs_ * C;
-      for (int64_t o = 0; o < C; ++o) out_row[o] = arg_row[o] >= 0 ? best[o] : 0.f;
     }
   });
   return {out, arg};
@@ -151,13 +187,16 @@ std::vector<at::Tensor> neighbour_mlp_max_backward_cpu(const at::Tensor& points,
   const int64_t B = points.size(0), N = points.size(1), D = points.size(2);
   const int64_t S = centers.size(1), K = idx.size(2);
   const Net net = make_net(D, wt, bs);
+  const auto wl = linear_layout(wt);
+  std::vector<const float*> w;
+  for (const auto& t : wl) w.push_back(t.data_ptr<float>());
   const int64_t C = net.width.back();
   const int64_t L = static_cast<int64_t>(net.wt.size());
   TORCH_CHECK(arg.sizes() == at::IntArrayRef({B, S, C}) && arg.scalar_type() == at::kLong,
               "neighbour_mlp_max_backward: arg must be int64 (B, S, C)");
   TORCH_CHECK(grad_out.sizes() == at::IntArrayRef({B, S, C}) && grad_out.scalar_type() == at::kFloat,
               "neighbour_mlp_max_backward: grad_out must be float32 (B, S, C)");
-  // parameter layout of one accumulator: per layer the transposed weight, then the bias
+  // one accumulator per thread: per layer the weight (out, in), then the bias
   std::vector<int64_t> w_off(L), b_off(L);
   int64_t n_par = 0;
   for (int64_t l = 0; l < L; ++l) {
@@ -174,67 +213,82 @@ std::vector<at::Tensor> neighbour_mlp_max_backward_cpu(const at::Tensor& points,
   const float* P = pts.data_ptr<float>();
   const float* Cn = cen.data_ptr<float>();
   const int64_t* I = ix.data_ptr<int64_t>();
+  check_slots(I, B * S * K, N);
   const int64_t* A = ag.data_ptr<int64_t>();
   const float* G = go.data_ptr<float>();
   const int64_t threads = at::get_num_threads();
   std::vector<std::vector<double>> acc(threads, std::vector<double>(n_par, 0.0));
   int64_t max_w = 0;
-  for (auto w : net.width) max_w = std::max(max_w, w);
-  at::parallel_for(0, B * S, 64, [&](int64_t begin, int64_t end) {
+  for (auto wd : net.width) max_w = std::max(max_w, wd);
+  at::parallel_for(0, B * S, 16, [&](int64_t begin, int64_t end) {
     std::vector<double>& g = acc[at::get_thread_num()];
-    std::vector<float> x(D), z(net.total), a(net.total), delta(max_w), prev(max_w);
-    std::vector<int64_t> done;
-    done.reserve(C);
+    std::vector<float> x(D * K), z(net.total * K), a(net.total * K), delta(max_w * K), prev(max_w * K);
+    std::vector<int64_t> lanes, lane_slots;
+    lanes.reserve(C);
+    lane_slots.reserve(C);
     for (int64_t bs_ = begin; bs_ < end; ++bs_) {
       const int64_t b = bs_ / S;
-      const float* c = Cn + bs_ * 3;
       const int64_t* slots = I + bs_ * K;
       const int64_t* arg_row = A + bs_ * C;
       const float* g_row = G + bs_ * C;
-      done.clear();
-      for (int64_t o0 = 0; o0 < C; ++o0) {
-        const int64_t j = arg_row[o0];
-        if (j < 0 || j >= K) continue;
+      // only the slots that won a channel with a gradient are recomputed, side by side
+      lanes.clear();
+      lane_slots.clear();
+      for (int64_t o = 0; o < C; ++o) {
+        const int64_t j = arg_row[o];
+        if (j < 0 || j >= K || g_row[o] == 0.f || slots[j] < 0) continue;
         bool seen = false;
-        for (int64_t d : done) seen = seen || d == j;
-        if (seen) continue;
-        done.push_back(j);
-        const int64_t p = slots[j];
-        if (p < 0 || p >= N) continue;
-        input_row(P + (b * N + p) * D, c, D, x.data());
-        forward_row(net, x.data(), z.data(), a.data());
-        // the gradient reaching this slot: the channels it won, through the last ReLU
-        int64_t off = net.total - C;
-        bool any = false;
-        for (int64_t o = 0; o < C; ++o) {
-          delta[o] = (arg_row[o] == j && z[off + o] > 0.f) ? g_row[o] : 0.f;
-          any = any || delta[o] != 0.f;
+        for (int64_t q : lanes) seen = seen || q == j;
+        if (!seen) {
+          lanes.push_back(j);
+          lane_slots.push_back(slots[j]);
         }
-        if (!any) continue;
-        for (int64_t l = L - 1; l >= 0; --l) {
-          const int64_t ni = net.width[l], no = net.width[l + 1];
-          const int64_t in_off = off - ni;  // activations of layer l - 1 (when l > 0)
-          const float* in = l == 0 ? x.data() : a.data() + in_off;
-          double* gw = g.data() + w_off[l];
-          double* gb = g.data() + b_off[l];
-          for (int64_t o = 0; o < no; ++o) gb[o] += delta[o];
+      }
+      const int64_t Kw = static_cast<int64_t>(lanes.size());
+      if (Kw == 0) continue;
+      gather_inputs(P + b * N * D, N, D, Cn + bs_ * 3, lane_slots.data(), Kw, x.data());
+      forward_slots(net, w, x.data(), Kw, z.data(), a.data());
+      // the gradient reaching each slot: the channels it won, through the last ReLU
+      int64_t off = net.total - C;
+      for (int64_t o = 0; o < C; ++o) {
+        float* d = delta.data() + o * Kw;
+        const float* zo = z.data() + (off + o) * Kw;
+        for (int64_t q = 0; q < Kw; ++q) d[q] = (arg_row[o] == lanes[q] && zo[q] > 0.f) ? g_row[o] : 0.f;
+      }
+      for (int64_t l = L - 1; l >= 0; --l) {
+        const int64_t ni = net.width[l], no = net.width[l + 1];
+        const int64_t in_off = off - ni;  // activations of layer l - 1 (when l > 0)
+        const float* in = l == 0 ? x.data() : a.data() + in_off * Kw;
+        double* gw = g.data() + w_off[l];
+        double* gb = g.data() + b_off[l];
+        for (int64_t o = 0; o < no; ++o) {
+          const float* __restrict d = delta.data() + o * Kw;
+          // a centre's few lanes are summed in float, the centres in double
+          float sb = 0.f;
+          for (int64_t j = 0; j < Kw; ++j) sb += d[j];
+          gb[o] += sb;
           for (int64_t i = 0; i < ni; ++i) {
-            const double v = in[i];
-            if (v == 0.0) continue;
-            double* gwi = gw + i * no;
-            for (int64_t o = 0; o < no; ++o) gwi[o] += v * delta[o];
+            const float* __restrict ai = in + i * Kw;
+            float sw = 0.f;
+            for (int64_t j = 0; j < Kw; ++j) sw += d[j] * ai[j];
+            gw[o * ni + i] += sw;
           }
-          if (l == 0) break;
-          const float* w = net.wt[l];
-          for (int64_t i = 0; i < ni; ++i) {
-            const float* wi = w + i * no;
-            float s = 0.f;
-            for (int64_t o = 0; o < no; ++o) s += wi[o] * delta[o];
-            prev[i] = z[in_off + i] > 0.f ? s : 0.f;
-          }
-          for (int64_t i = 0; i < ni; ++i) delta[i] = prev[i];
-          off = in_off;
         }
+        if (l == 0) break;
+        const float* W = w[l];
+        for (int64_t i = 0; i < ni; ++i) {
+          float* __restrict pi = prev.data() + i * Kw;
+          for (int64_t j = 0; j < Kw; ++j) pi[j] = 0.f;
+          for (int64_t o = 0; o < no; ++o) {
+            const float wv = W[o * ni + i];
+            const float* __restrict d = delta.data() + o * Kw;
+            for (int64_t j = 0; j < Kw; ++j) pi[j] += wv * d[j];
+          }
+          const float* zi = z.data() + (in_off + i) * Kw;
+          for (int64_t j = 0; j < Kw; ++j) pi[j] = zi[j] > 0.f ? pi[j] : 0.f;
+        }
+        std::swap(delta, prev);
+        off = in_off;
       }
     }
   });
@@ -245,15 +299,15 @@ std::vector<at::Tensor> neighbour_mlp_max_backward_cpu(const at::Tensor& points,
     auto gb = at::zeros({no}, points.options());
     float* gwp = gw.data_ptr<float>();
     float* gbp = gb.data_ptr<float>();
+    for (int64_t e = 0; e < no * ni; ++e) {
+      double sum = 0.0;
+      for (int64_t t = 0; t < threads; ++t) sum += acc[t][w_off[l] + e];
+      gwp[e] = static_cast<float>(sum);
+    }
     for (int64_t o = 0; o < no; ++o) {
-      for (int64_t i = 0; i < ni; ++i) {
-        double s = 0.0;
-        for (int64_t t = 0; t < threads; ++t) s += acc[t][w_off[l] + i * no + o];
-        gwp[o * ni + i] = static_cast<float>(s);
-      }
-      double s = 0.0;
-      for (int64_t t = 0; t < threads; ++t) s += acc[t][b_off[l] + o];
-      gbp[o] = static_cast<float>(s);
+      double sum = 0.0;
+      for (int64_t t = 0; t < threads; ++t) sum += acc[t][b_off[l] + o];
+      gbp[o] = static_cast<float>(sum);
     }
     grads.push_back(gw);
     grads.push_back(gb);
