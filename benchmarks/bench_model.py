@@ -13,9 +13,13 @@ Prints, for ``regformer_pp_kitti`` (eval mode, no grad) on
 
 On a GPU (``--device cuda``): CUDA-synchronised timing after warm-up, fp32 and bf16.
 
+The process first lets malloc keep freed memory (:func:`lidarreg.runtime.keep_freed_memory`),
+as the ``lidarreg`` commands do; GICP runs in the same process, so both sides have it.
+``--plain`` leaves malloc as it is.
+
 Usage::
 
-    python benchmarks/bench_model.py [--repeat 7] [--threads 2] [--device cpu|cuda] [--json]
+    python benchmarks/bench_model.py [--repeat 7] [--threads 2] [--device cpu|cuda] [--plain] [--json]
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import lidarreg  # noqa: E402
 import recipes  # noqa: E402
+from lidarreg.runtime import keep_freed_memory  # noqa: E402
 
 from _common import kitti_scan, median_ms, peak_memory_mib  # noqa: E402
 
@@ -59,11 +64,15 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--plain", action="store_true",
+                    help="leave malloc as it is (the lidarreg commands keep freed memory, lidarreg.runtime)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    kept = False if args.plain else keep_freed_memory()  # for both sides: GICP runs in this process too
     device = torch.device(args.device)
     src, tgt = kitti_scan(0), kitti_scan(5)
-    res: dict = {"device": str(device), "threads": args.threads, "torch": torch.__version__}
+    res: dict = {"device": str(device), "threads": args.threads, "torch": torch.__version__,
+                 "keeps_freed_memory": kept}
 
     model = recipes.create_model("regformer_pp_kitti").to(device).eval()
     res["parameters"] = model.num_parameters()
@@ -123,7 +132,8 @@ def main() -> int:
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
-    print(f"device {device} {res.get('gpu', '')}, torch {torch.__version__}, {args.threads} threads")
+    print(f"device {device} {res.get('gpu', '')}, torch {torch.__version__}, {args.threads} threads, "
+          f"malloc {'keeps freed memory' if kept else 'unchanged'}")
     print(f"regformer_pp_kitti: {res['parameters']:,} parameters")
     print(f"forward (64x1792, ring rows)     {res['forward_ms']:9.1f} ms   peak {res['forward_peak_mib'] or 0:.0f} MiB")
     if "forward_bf16_ms" in res:

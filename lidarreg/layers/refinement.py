@@ -221,7 +221,9 @@ class SetUpConv(nn.Module):
         nb = nbrs >= 0
         first = nbrs.gather(-1, nb.to(torch.uint8).argmax(-1, keepdim=True))
         h = self.mlp[1](rows.gather(y, torch.where(nb, nbrs, first)) + z.unsqueeze(-2))  # (n, k, m), in place
-        h = self.mlp.forward_from(h, 2).amax(-2)  # (n, C)
+        # max with the index of the winner: its backward writes the gradient to the winners
+        # (amax's spreads it over ties, an (n, k, C) comparison; ties here are the repeats)
+        h = self.mlp.forward_from(h, 2).max(-2).values  # (n, C)
         h = rows.scatter(torch.where(nb.any(-1, keepdim=True), h, torch.zeros((), dtype=h.dtype, device=h.device)))
         if self.fine_channels:
             h = torch.cat([h, zero_invalid(fine_feat, fine_mask)], -1)
