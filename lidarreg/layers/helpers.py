@@ -43,6 +43,8 @@ def masked_softmax(logits: Tensor, valid: Tensor, dim: int) -> Tensor:
         valid: bool, broadcastable to ``logits``.
         dim: the dimension to normalise over.
     """
+    if logits.device.type == "cpu" and bool(valid.all()):  # nothing to mask (no device sync on the CPU)
+        return torch.softmax(logits, dim)
     some = valid.any(dim, keepdim=True)
     # invalid entries at -inf get exp(-inf) = 0; a slice without a valid entry is evaluated
     # at its zeroed logits (a uniform softmax) and zeroed after, so that neither its weights
