@@ -75,6 +75,11 @@ def peak_memory_mib(fn: Callable[[], object], device: torch.device) -> float | N
         fn()
         torch.cuda.synchronize(device)
         return (torch.cuda.max_memory_allocated(device) - before) / 2**20
+    # freed memory that malloc keeps (lidarreg.runtime.keep_freed_memory) would serve the call
+    # without any rise of the resident set: give it back first
+    from lidarreg.runtime import release_freed_memory
+
+    release_freed_memory()
     if not _reset_hwm():
         return None
     before = _read_hwm_kib()

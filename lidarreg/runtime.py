@@ -31,7 +31,7 @@ import ctypes
 import ctypes.util
 import sys
 
-__all__ = ["keep_freed_memory", "keeps_freed_memory"]
+__all__ = ["keep_freed_memory", "keeps_freed_memory", "release_freed_memory"]
 
 # glibc <malloc.h>
 _M_TRIM_THRESHOLD = -1
@@ -83,3 +83,18 @@ def keep_freed_memory() -> bool:
 def keeps_freed_memory() -> bool:
     """Whether :func:`keep_freed_memory` is in effect in this process."""
     return _applied
+
+
+def release_freed_memory() -> bool:
+    """Return the memory that ``malloc`` keeps free to the system now (``malloc_trim(0)``).
+
+    For a long process that is done with its large tensors (a notebook after training), and
+    before measuring a peak resident set. Keeping freed memory stays in effect. Returns False
+    (and does nothing) where the C library has no such call.
+    """
+    libc = _glibc()
+    if libc is None:
+        return False
+    libc.malloc_trim.argtypes = (ctypes.c_size_t,)
+    libc.malloc_trim(0)
+    return True

@@ -57,13 +57,13 @@ def test_keep_freed_memory_is_process_wide_and_changes_no_result():
         "torch.manual_seed(0); m = torch.nn.Linear(64, 128); x = torch.randn(70000, 64)\n"
         "a = m(x); before = r.keeps_freed_memory(); ok = r.keep_freed_memory()\n"
         "b = m(x); del b; c = m(x)\n"
-        "print(before, ok, r.keeps_freed_memory(), r.keep_freed_memory(), torch.equal(a, c))\n"
+        "print(before, ok, r.keeps_freed_memory(), r.keep_freed_memory(), torch.equal(a, c), r.release_freed_memory())\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     if out[1] == "False":
         assert not sys.platform.startswith("linux") or "glibc" not in " ".join(__import__("platform").libc_ver())
         pytest.skip("malloc keeps freed memory on Linux with glibc only")
-    assert out == ["False", "True", "True", "True", "True"]
+    assert out == ["False", "True", "True", "True", "True", "True"]
 
 
 def test_thin_linear_is_linear_with_the_same_gradients():
