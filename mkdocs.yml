@@ -90,6 +90,7 @@ nav:
       - lidarreg.models: api/models.md
       - lidarreg.backbones: api/backbones.md
       - lidarreg.geometry: api/geometry.md
+      - lidarreg.runtime: api/runtime.md
       - lidarreg.data: api/data.md
       - lidarreg.data.io: api/io.md
       - lidarreg.data.datasets: api/datasets.md

@@ -74,7 +74,8 @@ def neighbour_mlp_max(
         points: (B, N, D) float32 / float64, x, y, z first (then any features, not centred).
         centers: (B, S, 3), same dtype: the offsets are taken from these.
         idx: (B, S, k) int64 indices into ``points[b]``, -1 for an empty slot.
-        weights: per layer (C_l, C_{l-1}) with C_0 = D; biases: per layer (C_l,).
+        weights: per layer (C_l, C_{l-1}), with C_0 = D.
+        biases: per layer (C_l,).
         backend: ``None`` (the C++ kernel for float32 CPU inputs whose points and centres need
             no gradient, else the reference), ``"reference"`` or ``"cpu"``.
 

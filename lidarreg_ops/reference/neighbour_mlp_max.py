@@ -20,8 +20,11 @@ def neighbour_mlp_max(points: torch.Tensor, centers: torch.Tensor, idx: torch.Te
     activations of every layer.
 
     Args:
-        points: (B, N, D) float, xyz first; centers: (B, S, 3); idx: (B, S, k) int64, -1 padded.
-        weights / biases: ``nn.Linear`` layout, (C_l, C_{l-1}) and (C_l,).
+        points: (B, N, D) float, xyz first.
+        centers: (B, S, 3).
+        idx: (B, S, k) int64, -1 padded.
+        weights: ``nn.Linear`` layout, (C_l, C_{l-1}) per layer.
+        biases: (C_l,) per layer.
 
     Returns:
         (B, S, C_L), 0 at centres without a valid neighbour.
