@@ -251,7 +251,7 @@ def _correlate(target: Tensor, kernels: Tensor) -> Tensor:
     spectrum = torch.fft.rfft2(target, s=(P, P))[:, None] * torch.fft.rfft2(kernels, s=(P, P)).conj()
     raw = torch.fft.irfft2(spectrum, s=(P, P))[..., :n, :n]
     score = raw.round()
-    if float((raw - score).abs().max()) <= 0.25:
+    if torch.compiler.is_compiling() or float((raw - score).abs().max()) <= 0.25:
         return score
     # (a grouped convolution takes a slow path on the CPU: 220x slower for two pairs)
     return torch.stack([F.conv2d(target[b:b + 1, None], kernels[b][:, None])[0] for b in range(B)])

@@ -43,7 +43,10 @@ def masked_softmax(logits: Tensor, valid: Tensor, dim: int) -> Tensor:
         valid: bool, broadcastable to ``logits``.
         dim: the dimension to normalise over.
     """
-    if logits.device.type == "cpu" and bool(valid.all()):  # nothing to mask (no device sync on the CPU)
+    # the shortcuts ask the data (cheap on the CPU: no device sync); traced code takes the
+    # general path, whose shape does not depend on the values
+    eager_cpu = logits.device.type == "cpu" and not torch.compiler.is_compiling()
+    if eager_cpu and bool(valid.all()):  # nothing to mask
         return torch.softmax(logits, dim)
     some = valid.any(dim, keepdim=True)
     # invalid entries at -inf get exp(-inf) = 0; a slice without a valid entry is evaluated
@@ -52,7 +55,7 @@ def masked_softmax(logits: Tensor, valid: Tensor, dim: int) -> Tensor:
     # the masks are combined on their own (broadcast) shape, not on the logits'.
     x = logits.masked_fill(~valid & some, float("-inf"))
     # on the CPU, where asking costs no device sync, skip the passes for empty slices if there are none
-    if logits.device.type == "cpu" and bool(some.all()):
+    if eager_cpu and bool(some.all()):
         return torch.softmax(x, dim)
     return torch.softmax(x.masked_fill(~some, 0.0), dim).masked_fill(~some, 0.0)
 
@@ -86,7 +89,8 @@ def thin_linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor
     GFLOP/s in MKL, the transposed product 3-4x faster (a (130190, 10) input with 64
     outputs: 24 against 6 ms on two cores).
     """
-    if weight.shape[1] <= THIN_INPUT and x.device.type == "cpu" and torch.is_grad_enabled() and weight.requires_grad:
+    if (weight.shape[1] <= THIN_INPUT and x.device.type == "cpu" and torch.is_grad_enabled() and weight.requires_grad
+            and not torch.is_autocast_enabled("cpu")):
         return _ThinLinear.apply(x, weight, bias)
     return F.linear(x, weight, bias)
 
@@ -171,11 +175,17 @@ class ValidRows:
 
     def __init__(self, mask: Tensor) -> None:
         self.shape = tuple(mask.shape)
-        self.rows = mask.reshape(-1).nonzero().squeeze(1)
+        self.mask = mask
+        # traced code (torch.compile / export) keeps every row: a selection by value has a
+        # data-dependent size; :meth:`scatter` then zeroes the invalid rows instead
+        self.all_rows = torch.compiler.is_compiling()
+        flat = mask.reshape(-1)
+        self.rows = torch.arange(flat.numel(), device=mask.device) if self.all_rows else flat.nonzero().squeeze(1)
 
     def take(self, x: Tensor) -> Tensor:
         """(B, h, w, *rest) -> (n, *rest)."""
-        return x.reshape(-1, *x.shape[3:]).index_select(0, self.rows)
+        flat = x.reshape(-1, *x.shape[3:])
+        return flat if self.all_rows else flat.index_select(0, self.rows)
 
     def neighbours(self, idx: Tensor, pixels_per_image: int) -> Tensor:
         """(B, h, w, k) indices into each image's ``pixels_per_image`` pixels -> (n, k) into the batch."""
@@ -190,6 +200,8 @@ class ValidRows:
 
     def scatter(self, values: Tensor) -> Tensor:
         """(n, C) values of the valid pixels -> (B, h, w, C), exactly 0 elsewhere."""
+        if self.all_rows:
+            return zero_invalid(values.view(*self.shape, values.shape[-1]), self.mask)
         out = values.new_zeros(self.shape[0] * self.shape[1] * self.shape[2], values.shape[-1])
         return out.index_copy(0, self.rows, values).view(*self.shape, values.shape[-1])
 
