@@ -255,16 +255,3 @@ def test_refiner_start_noise_is_training_only_and_keeps_the_coarse_pose():
     with pytest.raises(ValueError, match="refine_start_noise"):
         recipes.RegFormerConfig(refine_start_noise=(-1.0, 0.0))
 
-
-def test_fft_correlation_gives_the_convolution_counts_exactly():
-    import torch.nn.functional as F
-
-    from lidarreg.layers.bev_search import _correlate
-
-    g = torch.Generator().manual_seed(0)
-    for density in (0.05, 0.5, 1.0):
-        target = (torch.rand(2, 30, 30, generator=g) < density).float()
-        kernels = (torch.rand(2, 7, 20, 20, generator=g) < density).float()
-        conv = torch.stack([F.conv2d(target[b:b + 1, None], kernels[b][:, None])[0] for b in range(2)])
-        got = _correlate(target, kernels)
-        assert got.shape == (2, 7, 11, 11) and torch.equal(got, conv)

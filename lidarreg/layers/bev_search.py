@@ -187,9 +187,12 @@ class BEVPoseSearch(nn.Module):
         rotated = torch.zeros(B * Y * G * G + 1, device=smap.device)  # the last cell takes what falls outside
         rotated[torch.where(inside, k * G * G + ri * G + rj, B * Y * G * G)] = 1.0
         rotated = rotated[:-1]
-        # correlate every rotated source map with its target map over the shifts
+        # correlate every rotated source map with its target map over the shifts, one pair at a
+        # time (a grouped convolution takes a slow path on the CPU: 220x slower for two pairs;
+        # an FFT correlation was no faster for the 240 yaws of a pair)
         target = F.pad(tmap[:, None], (S, S, S, S))  # (B, 1, G + 2S, G + 2S)
-        score = _correlate(target[:, 0], rotated.view(B, Y, G, G))  # (B, Y, 2S+1, 2S+1)
+        kernels = rotated.view(B, Y, 1, G, G)
+        score = torch.stack([F.conv2d(target[b:b + 1], kernels[b])[0] for b in range(B)])  # (B, Y, 2S+1, 2S+1)
         flat = score.flatten(1)
         best, arg = flat.max(1)
         yi, rem = arg // ((2 * S + 1) ** 2), arg % ((2 * S + 1) ** 2)
@@ -229,32 +232,6 @@ class BEVPoseSearch(nn.Module):
             q_ground = q_ground * torch.where((q_ground * q_out).sum(-1, keepdim=True) < 0, -1.0, 1.0)  # q's hemisphere
             q_out = torch.where(levelled[:, None], q_ground, q_out)
         return BEVSearchOutput(q_out, t.to(q.dtype), score)
-
-
-def _correlate(target: Tensor, kernels: Tensor) -> Tensor:
-    """``score[b, y, u, v] = sum_ij target[b, u + i, v + j] * kernels[b, y, i, j]`` of 0/1 maps.
-
-    Args:
-        target: (B, P, P) padded target maps; kernels: (B, Y, G, G), G <= P.
-
-    Returns:
-        (B, Y, P - G + 1, P - G + 1) overlap counts (whole numbers), as float32.
-
-    By FFT on the P x P grid (a circular correlation, exact here: ``u + i <= P - 1`` never
-    wraps), rounded to the whole counts that it approximates to about 1e-4; a convolution
-    computes the same counts exactly but took 1.3x as long for the 240 yaws of a pair on the
-    CPU. Where the rounding is not clear (a deviation above 0.25) the convolution runs.
-    """
-    B, Y, G, _ = kernels.shape
-    P = target.shape[-1]
-    n = P - G + 1
-    spectrum = torch.fft.rfft2(target, s=(P, P))[:, None] * torch.fft.rfft2(kernels, s=(P, P)).conj()
-    raw = torch.fft.irfft2(spectrum, s=(P, P))[..., :n, :n]
-    score = raw.round()
-    if torch.compiler.is_compiling() or float((raw - score).abs().max()) <= 0.25:
-        return score
-    # (a grouped convolution takes a slow path on the CPU: 220x slower for two pairs)
-    return torch.stack([F.conv2d(target[b:b + 1, None], kernels[b][:, None])[0] for b in range(B)])
 
 
 def _rot_z(yaw: Tensor) -> Tensor:
