@@ -19,12 +19,12 @@ LIB.define(
 )
 LIB.define("range_scatter(Tensor cell, Tensor key, int num_cells) -> Tensor")
 LIB.define(
-    "neighbour_mlp_max(Tensor points, Tensor centers, Tensor idx, Tensor[] weights_t, Tensor[] biases) "
+    "neighbour_mlp_max(Tensor points, Tensor centers, Tensor idx, Tensor[] weights, Tensor[] biases) "
     "-> (Tensor, Tensor)"
 )
 LIB.define(
     "neighbour_mlp_max_backward(Tensor points, Tensor centers, Tensor idx, Tensor arg, Tensor grad_out, "
-    "Tensor[] weights_t, Tensor[] biases) -> Tensor[]"
+    "Tensor[] weights, Tensor[] biases) -> Tensor[]"
 )
 
 
@@ -43,16 +43,16 @@ def _range_scatter_fake(cell, key, num_cells):
 
 
 @torch.library.register_fake("lidarreg::neighbour_mlp_max")
-def _neighbour_mlp_max_fake(points, centers, idx, weights_t, biases):
-    B, S, C = centers.shape[0], centers.shape[1], weights_t[-1].shape[1]
+def _neighbour_mlp_max_fake(points, centers, idx, weights, biases):
+    B, S, C = centers.shape[0], centers.shape[1], weights[-1].shape[0]
     return points.new_empty((B, S, C)), idx.new_empty((B, S, C))
 
 
 @torch.library.register_fake("lidarreg::neighbour_mlp_max_backward")
-def _neighbour_mlp_max_backward_fake(points, centers, idx, arg, grad_out, weights_t, biases):
+def _neighbour_mlp_max_backward_fake(points, centers, idx, arg, grad_out, weights, biases):
     out = []
-    for w, b in zip(weights_t, biases):
-        out += [w.new_empty((w.shape[1], w.shape[0])), b.new_empty(b.shape)]
+    for w, b in zip(weights, biases):
+        out += [w.new_empty(w.shape), b.new_empty(b.shape)]
     return out
 
 

@@ -4,9 +4,9 @@ The patch embedding of RegFormer (:class:`lidarreg.KernelPatchEmbedding`) runs a
 point-wise MLP (``3 -> 8 -> 8 -> 16`` channels) on the ``k = 32`` neighbours of every centre
 and keeps the channel-wise maximum. In plain PyTorch that is a stack of (B, S, k, C) tensors,
 each written and read again in the forward and the backward, for a few multiply-adds per
-value. The C++ kernel evaluates the MLP row by row in registers and keeps only the maximum and
-the slot it came from; its backward recomputes the MLP for the slots that won a channel and
-back-propagates into the weights and biases. The reference (:mod:`lidarreg_ops.reference`)
+value. The C++ kernel evaluates the MLP on the k slots of a centre side by side (vectorised
+over the slots) and keeps only the maximum and the slot it came from; its backward recomputes
+the MLP for the slots that won a channel and back-propagates into the weights and biases. The reference (:mod:`lidarreg_ops.reference`)
 is the plain-PyTorch version: the fallback and the test oracle.
 
 Gradients: the kernel gives the gradients of the weights and biases. When ``points`` or
@@ -39,12 +39,11 @@ def _kernel_available(backend: str) -> str | None:
 class _NeighbourMLPMax(torch.autograd.Function):
     @staticmethod
     def forward(ctx, points, centers, idx, *params):  # noqa: D102
-        weights, biases = params[0::2], params[1::2]
-        wt = [w.detach().t().contiguous() for w in weights]
-        bs = [b.detach().contiguous() for b in biases]
-        out, arg = torch.ops.lidarreg.neighbour_mlp_max(points, centers, idx, wt, bs)
-        ctx.save_for_backward(points, centers, idx, arg, *wt, *bs)
-        ctx.layers = len(wt)
+        weights = [w.detach() for w in params[0::2]]
+        biases = [b.detach() for b in params[1::2]]
+        out, arg = torch.ops.lidarreg.neighbour_mlp_max(points, centers, idx, weights, biases)
+        ctx.save_for_backward(points, centers, idx, arg, *weights, *biases)
+        ctx.layers = len(weights)
         return out
 
     @staticmethod

@@ -95,11 +95,11 @@ def test_registered_ops_pass_opcheck():
     torch.library.opcheck(torch.ops.lidarreg.range_scatter.default,
                           (torch.tensor([0, 2, 2, -1]), torch.tensor([1.0, 3.0, 2.0, 0.0]), 4))
     pts, cen, idx = torch.rand(2, 9, 4), torch.rand(2, 5, 3), torch.randint(-1, 9, (2, 5, 3))
-    wt, bs = [torch.rand(4, 6), torch.rand(6, 2)], [torch.rand(6), torch.rand(2)]
-    torch.library.opcheck(torch.ops.lidarreg.neighbour_mlp_max.default, (pts, cen, idx, wt, bs))
-    out, arg = torch.ops.lidarreg.neighbour_mlp_max(pts, cen, idx, wt, bs)
+    ws, bs = [torch.rand(6, 4), torch.rand(2, 6)], [torch.rand(6), torch.rand(2)]
+    torch.library.opcheck(torch.ops.lidarreg.neighbour_mlp_max.default, (pts, cen, idx, ws, bs))
+    out, arg = torch.ops.lidarreg.neighbour_mlp_max(pts, cen, idx, ws, bs)
     torch.library.opcheck(torch.ops.lidarreg.neighbour_mlp_max_backward.default,
-                          (pts, cen, idx, arg, torch.rand(2, 5, 2), wt, bs))
+                          (pts, cen, idx, arg, torch.rand(2, 5, 2), ws, bs))
 
 
 def test_torch_compile_and_export_see_the_custom_op():

@@ -32,6 +32,7 @@ This is not in the paper: RegFormer++ regresses the coarse translation from pool
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import NamedTuple
 
 import torch
@@ -40,7 +41,7 @@ from torch import Tensor, nn
 
 from ..geometry import matrix_to_quat, quat_mul, quat_to_matrix
 from .checks import check_mask, check_tensor
-from .ground import GroundPlane, ground_plane, level_rotation
+from .ground import ground_plane, level_rotation
 
 __all__ = ["BEVPoseSearch", "BEVSearchOutput", "bev_structure_map"]
 
@@ -152,25 +153,16 @@ class BEVPoseSearch(nn.Module):
         src_level, tgt_level = tilt, torch.eye(3, device=R.device).expand_as(R)
         levelled = torch.zeros(B, dtype=torch.bool, device=R.device)
         height = torch.zeros(B, device=R.device)
-        same = src_xyz.shape == tgt_xyz.shape  # one call for both clouds (the same per cloud, fewer ops)
         if self.tilt == "ground":
-            if same:
-                g = ground_plane(torch.cat([src_xyz, tgt_xyz]), torch.cat([src_mask, tgt_mask]))
-                gs, gt = (GroundPlane(*(v[:B] for v in g)), GroundPlane(*(v[B:] for v in g)))
-            else:
-                gs, gt = ground_plane(src_xyz, src_mask), ground_plane(tgt_xyz, tgt_mask)
+            gs, gt = _for_both(ground_plane, src_xyz, src_mask, tgt_xyz, tgt_mask)
             levelled = gs.valid & gt.valid
             src_level = torch.where(levelled[:, None, None], level_rotation(gs.normal), src_level)
             tgt_level = torch.where(levelled[:, None, None], level_rotation(gt.normal), tgt_level)
             height = torch.where(levelled, gt.height - gs.height, height)
         src = src_xyz.detach().float() @ src_level.transpose(1, 2)
         tgt = tgt_xyz.detach().float() @ tgt_level.transpose(1, 2)
-        if same:
-            smap, tmap = bev_structure_map(torch.cat([src, tgt]), torch.cat([src_mask, tgt_mask]), cell=c,
-                                           extent=self.extent, min_height=self.min_height).split(B)
-        else:
-            smap = bev_structure_map(src, src_mask, cell=c, extent=self.extent, min_height=self.min_height)
-            tmap = bev_structure_map(tgt, tgt_mask, cell=c, extent=self.extent, min_height=self.min_height)
+        smap, tmap = _for_both(partial(bev_structure_map, cell=c, extent=self.extent, min_height=self.min_height),
+                               src, src_mask, tgt, tgt_mask)
         G = smap.shape[-1]
         axis = (torch.arange(G, device=smap.device, dtype=torch.float32) + 0.5) * c - self.extent
         # rotate the source maps by every candidate yaw (nearest-cell resampling of the centres)
@@ -232,6 +224,19 @@ class BEVPoseSearch(nn.Module):
             q_ground = q_ground * torch.where((q_ground * q_out).sum(-1, keepdim=True) < 0, -1.0, 1.0)  # q's hemisphere
             q_out = torch.where(levelled[:, None], q_ground, q_out)
         return BEVSearchOutput(q_out, t.to(q.dtype), score)
+
+
+def _for_both(fn, src: Tensor, src_mask: Tensor, tgt: Tensor, tgt_mask: Tensor):
+    """``(fn(src, src_mask), fn(tgt, tgt_mask))`` of a per-cloud batch function, as one call on
+    both batches when their shapes agree (the same results, half the operations). ``fn``
+    returns a tensor or a named tuple of tensors, batch first."""
+    if src.shape != tgt.shape:
+        return fn(src, src_mask), fn(tgt, tgt_mask)
+    out = fn(torch.cat([src, tgt]), torch.cat([src_mask, tgt_mask]))
+    B = src.shape[0]
+    if isinstance(out, tuple):
+        return type(out)(*(v[:B] for v in out)), type(out)(*(v[B:] for v in out))
+    return out[:B], out[B:]
 
 
 def _rot_z(yaw: Tensor) -> Tensor:

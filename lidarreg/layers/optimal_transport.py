@@ -70,16 +70,13 @@ def _masked_logsumexp(x: Tensor, mask: Tensor, dim: int) -> Tensor:
     A reduction over no entry gives ``log(tiny)`` (finite) instead of ``-inf`` so that
     nothing downstream becomes NaN; callers discard those values.
     """
-    x = torch.where(mask, x, float("-inf"))
-    peak = x.detach().amax(dim=dim, keepdim=True)  # any constant works; detached: autograd saves less
-    peak = torch.where(torch.isfinite(peak), peak, 0.0)
-    total = (x - peak).exp().sum(dim=dim, keepdim=True)
-    return (total.clamp_min(torch.finfo(x.dtype).tiny).log() + peak).squeeze(dim)
+    return _logsumexp_of_masked(torch.where(mask, x, float("-inf")), dim)
 
 
 def _logsumexp_of_masked(x: Tensor, dim: int) -> Tensor:
     """:func:`_masked_logsumexp` of an ``x`` that holds ``-inf`` exactly at the masked entries
     (the Sinkhorn iterations mask their kernel once instead of at every reduction)."""
+    # any constant works as the shift; detached: autograd saves less
     peak = torch.nan_to_num(x.detach().amax(dim=dim, keepdim=True), nan=0.0, posinf=0.0, neginf=0.0)
     total = (x - peak).exp().sum(dim=dim, keepdim=True)
     return (total.clamp_min(torch.finfo(x.dtype).tiny).log() + peak).squeeze(dim)

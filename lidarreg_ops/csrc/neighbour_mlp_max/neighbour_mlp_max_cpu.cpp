@@ -6,8 +6,7 @@
 //   out[b, s, c] = max_j a_j[c]  (0 without a valid slot), arg[b, s, c] = the first slot of the max
 // The per-neighbour activations are never stored: the backward recomputes the MLP for the
 // slots that won a channel and back-propagates into the parameters only.
-// Weights come transposed, (in, out) row-major (the op's interface); the kernels read them in
-// nn.Linear's (out, in) layout.
+// Weights in nn.Linear's layout: (out, in) row-major.
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 #include <torch/types.h>
@@ -21,36 +20,25 @@ namespace {
 constexpr int64_t kMaxWidth = 1024;
 
 struct Net {
-  std::vector<const float*> wt;  // layer l: (width[l], width[l + 1]) row-major
-  std::vector<const float*> b;   // layer l: (width[l + 1])
-  std::vector<int64_t> width;    // width[0] = D, width[l + 1] = outputs of layer l
-  int64_t total = 0;             // sum of the layer output widths
+  std::vector<const float*> w;  // layer l: (width[l + 1], width[l]) row-major
+  std::vector<const float*> b;  // layer l: (width[l + 1])
+  std::vector<int64_t> width;   // width[0] = D, width[l + 1] = outputs of layer l
+  int64_t total = 0;            // sum of the layer output widths
 };
 
-Net make_net(int64_t D, const std::vector<at::Tensor>& wt, const std::vector<at::Tensor>& b) {
-  TORCH_CHECK(!wt.empty() && wt.size() == b.size(), "neighbour_mlp_max: weights and biases of every layer expected");
-  Net n;
-  n.width.push_back(D);
-  for (size_t l = 0; l < wt.size(); ++l) {
-    TORCH_CHECK(wt[l].dim() == 2 && wt[l].size(0) == n.width.back() && wt[l].scalar_type() == at::kFloat &&
-                    wt[l].is_contiguous() && wt[l].device().is_cpu(),
-                "neighbour_mlp_max: transposed weight ", l, " must be a contiguous float32 CPU tensor (",
-                n.width.back(), ", out)");
-    const int64_t out = wt[l].size(1);
-    TORCH_CHECK(out >= 1 && out <= kMaxWidth, "neighbour_mlp_max: layer widths must be in [1, ", kMaxWidth, "]");
-    TORCH_CHECK(b[l].dim() == 1 && b[l].size(0) == out && b[l].scalar_type() == at::kFloat && b[l].is_contiguous() &&
-                    b[l].device().is_cpu(),
-                "neighbour_mlp_max: bias ", l, " must be a contiguous float32 CPU tensor (", out, ")");
-    n.wt.push_back(wt[l].data_ptr<float>());
-    n.b.push_back(b[l].data_ptr<float>());
-    n.width.push_back(out);
-    n.total += out;
-  }
-  TORCH_CHECK(D >= 3 && D <= kMaxWidth, "neighbour_mlp_max: points must have 3 to ", kMaxWidth, " channels");
-  return n;
-}
+// The checked, contiguous inputs of both kernels and their raw pointers.
+struct Problem {
+  at::Tensor points, centers, idx;
+  std::vector<at::Tensor> weights, biases;
+  Net net;
+  int64_t B, N, D, S, K, C;
+  const float* P;
+  const float* Cn;
+  const int64_t* I;
+};
 
-void check_inputs(const at::Tensor& points, const at::Tensor& centers, const at::Tensor& idx) {
+Problem prepare(const at::Tensor& points, const at::Tensor& centers, const at::Tensor& idx, at::TensorList weights,
+                at::TensorList biases) {
   TORCH_CHECK(points.dim() == 3 && points.scalar_type() == at::kFloat && points.device().is_cpu(),
               "neighbour_mlp_max: points must be a float32 CPU tensor (B, N, D)");
   TORCH_CHECK(centers.dim() == 3 && centers.size(2) == 3 && centers.size(0) == points.size(0) &&
@@ -59,6 +47,42 @@ void check_inputs(const at::Tensor& points, const at::Tensor& centers, const at:
   TORCH_CHECK(idx.dim() == 3 && idx.size(0) == points.size(0) && idx.size(1) == centers.size(1) &&
                   idx.scalar_type() == at::kLong && idx.device().is_cpu(),
               "neighbour_mlp_max: idx must be an int64 CPU tensor (B, S, k)");
+  TORCH_CHECK(!weights.empty() && weights.size() == biases.size(),
+              "neighbour_mlp_max: weights and biases of every layer expected");
+  Problem q;
+  q.points = points.contiguous();
+  q.centers = centers.contiguous();
+  q.idx = idx.contiguous();
+  q.B = points.size(0), q.N = points.size(1), q.D = points.size(2), q.S = centers.size(1), q.K = idx.size(2);
+  TORCH_CHECK(q.D >= 3 && q.D <= kMaxWidth, "neighbour_mlp_max: points must have 3 to ", kMaxWidth, " channels");
+  q.net.width.push_back(q.D);
+  for (size_t l = 0; l < weights.size(); ++l) {
+    const int64_t in = q.net.width.back();
+    const at::Tensor& w = weights[l];
+    const at::Tensor& b = biases[l];
+    TORCH_CHECK(w.dim() == 2 && w.size(1) == in && w.size(0) >= 1 && w.size(0) <= kMaxWidth &&
+                    w.scalar_type() == at::kFloat && w.device().is_cpu(),
+                "neighbour_mlp_max: weight ", l, " must be a float32 CPU tensor (out, ", in, "), out in [1, ",
+                kMaxWidth, "]");
+    const int64_t out = w.size(0);
+    TORCH_CHECK(b.dim() == 1 && b.size(0) == out && b.scalar_type() == at::kFloat && b.device().is_cpu(),
+                "neighbour_mlp_max: bias ", l, " must be a float32 CPU tensor (", out, ")");
+    q.weights.push_back(w.contiguous());
+    q.biases.push_back(b.contiguous());
+    q.net.w.push_back(q.weights.back().data_ptr<float>());
+    q.net.b.push_back(q.biases.back().data_ptr<float>());
+    q.net.width.push_back(out);
+    q.net.total += out;
+  }
+  q.C = q.net.width.back();
+  q.P = q.points.data_ptr<float>();
+  q.Cn = q.centers.data_ptr<float>();
+  q.I = q.idx.data_ptr<int64_t>();
+  int64_t bad = 0;
+  const int64_t count = q.B * q.S * q.K;
+  for (int64_t i = 0; i < count; ++i) bad |= (q.I[i] < -1) | (q.I[i] >= q.N);
+  TORCH_CHECK(!bad, "neighbour_mlp_max: idx values must be in [-1, ", q.N, ")");
+  return q;
 }
 
 // The K neighbour slots of one centre are evaluated together, channel-major ([channel][slot]),
@@ -85,13 +109,12 @@ inline void gather_inputs(const float* P, int64_t N, int64_t D, const float* c, 
 
 // forward of the K slots: z and a hold every layer's pre-activations and activations,
 // layer after layer ([channel][slot]); returns the last activations
-inline const float* forward_slots(const Net& n, const std::vector<const float*>& w, const float* x, int64_t K,
-                                  float* z, float* a) {
+inline const float* forward_slots(const Net& n, const float* x, int64_t K, float* z, float* a) {
   const float* in = x;
   int64_t off = 0;
-  for (size_t l = 0; l < w.size(); ++l) {
+  for (size_t l = 0; l < n.w.size(); ++l) {
     const int64_t ni = n.width[l], no = n.width[l + 1];
-    const float* W = w[l];  // (no, ni), nn.Linear layout
+    const float* W = n.w[l];  // (no, ni)
     for (int64_t o = 0; o < no; ++o) {
       float* __restrict zo = z + (off + o) * K;
       float* __restrict ao = a + (off + o) * K;
@@ -110,42 +133,19 @@ inline const float* forward_slots(const Net& n, const std::vector<const float*>&
   return in;
 }
 
-void check_slots(const int64_t* I, int64_t count, int64_t N) {
-  int64_t bad = 0;
-  for (int64_t i = 0; i < count; ++i) bad |= (I[i] < -1) | (I[i] >= N);
-  TORCH_CHECK(!bad, "neighbour_mlp_max: idx values must be in [-1, ", N, ")");
-}
-
-// the weights in nn.Linear layout (out, in), from the transposed ones the op receives
-std::vector<at::Tensor> linear_layout(const std::vector<at::Tensor>& wt) {
-  std::vector<at::Tensor> w;
-  for (const auto& t : wt) w.push_back(t.t().contiguous());
-  return w;
-}
-
 }  // namespace
 
 std::tuple<at::Tensor, at::Tensor> neighbour_mlp_max_cpu(const at::Tensor& points, const at::Tensor& centers,
-                                                          const at::Tensor& idx, at::TensorList weights_t,
+                                                          const at::Tensor& idx, at::TensorList weights,
                                                           at::TensorList biases) {
-  check_inputs(points, centers, idx);
-  const std::vector<at::Tensor> wt(weights_t.begin(), weights_t.end()), bs(biases.begin(), biases.end());
-  const int64_t B = points.size(0), N = points.size(1), D = points.size(2);
-  const int64_t S = centers.size(1), K = idx.size(2);
-  const Net net = make_net(D, wt, bs);
-  const auto wl = linear_layout(wt);
-  std::vector<const float*> w;
-  for (const auto& t : wl) w.push_back(t.data_ptr<float>());
-  const int64_t C = net.width.back();
-  const auto pts = points.contiguous();
-  const auto cen = centers.contiguous();
-  const auto ix = idx.contiguous();
+  const Problem q = prepare(points, centers, idx, weights, biases);
+  const Net& net = q.net;
+  const int64_t B = q.B, N = q.N, D = q.D, S = q.S, K = q.K, C = q.C;
+  const float* P = q.P;
+  const float* Cn = q.Cn;
+  const int64_t* I = q.I;
   auto out = at::zeros({B, S, C}, points.options());
   auto arg = at::full({B, S, C}, -1, idx.options());
-  const float* P = pts.data_ptr<float>();
-  const float* Cn = cen.data_ptr<float>();
-  const int64_t* I = ix.data_ptr<int64_t>();
-  check_slots(I, B * S * K, N);
   float* O = out.data_ptr<float>();
   int64_t* A = arg.data_ptr<int64_t>();
   at::parallel_for(0, B * S, 16, [&](int64_t begin, int64_t end) {
@@ -157,7 +157,7 @@ std::tuple<at::Tensor, at::Tensor> neighbour_mlp_max_cpu(const at::Tensor& point
       for (int64_t j = 0; j < K; ++j) any = any || slots[j] >= 0;
       if (!any) continue;  // out 0, arg -1
       gather_inputs(P + b * N * D, N, D, Cn + bs_ * 3, slots, K, x.data());
-      const float* last = forward_slots(net, w, x.data(), K, z.data(), a.data());
+      const float* last = forward_slots(net, x.data(), K, z.data(), a.data());
       float* out_row = O + bs_ * C;
       int64_t* arg_row = A + bs_ * C;
       for (int64_t o = 0; o < C; ++o) {
@@ -180,18 +180,15 @@ std::tuple<at::Tensor, at::Tensor> neighbour_mlp_max_cpu(const at::Tensor& point
 
 std::vector<at::Tensor> neighbour_mlp_max_backward_cpu(const at::Tensor& points, const at::Tensor& centers,
                                                        const at::Tensor& idx, const at::Tensor& arg,
-                                                       const at::Tensor& grad_out, at::TensorList weights_t,
+                                                       const at::Tensor& grad_out, at::TensorList weights,
                                                        at::TensorList biases) {
-  check_inputs(points, centers, idx);
-  const std::vector<at::Tensor> wt(weights_t.begin(), weights_t.end()), bs(biases.begin(), biases.end());
-  const int64_t B = points.size(0), N = points.size(1), D = points.size(2);
-  const int64_t S = centers.size(1), K = idx.size(2);
-  const Net net = make_net(D, wt, bs);
-  const auto wl = linear_layout(wt);
-  std::vector<const float*> w;
-  for (const auto& t : wl) w.push_back(t.data_ptr<float>());
-  const int64_t C = net.width.back();
-  const int64_t L = static_cast<int64_t>(net.wt.size());
+  const Problem q = prepare(points, centers, idx, weights, biases);
+  const Net& net = q.net;
+  const int64_t B = q.B, N = q.N, D = q.D, S = q.S, K = q.K, C = q.C;
+  const float* P = q.P;
+  const float* Cn = q.Cn;
+  const int64_t* I = q.I;
+  const int64_t L = static_cast<int64_t>(net.w.size());
   TORCH_CHECK(arg.sizes() == at::IntArrayRef({B, S, C}) && arg.scalar_type() == at::kLong,
               "neighbour_mlp_max_backward: arg must be int64 (B, S, C)");
   TORCH_CHECK(grad_out.sizes() == at::IntArrayRef({B, S, C}) && grad_out.scalar_type() == at::kFloat,
@@ -205,15 +202,8 @@ std::vector<at::Tensor> neighbour_mlp_max_backward_cpu(const at::Tensor& points,
     b_off[l] = n_par;
     n_par += net.width[l + 1];
   }
-  const auto pts = points.contiguous();
-  const auto cen = centers.contiguous();
-  const auto ix = idx.contiguous();
   const auto ag = arg.contiguous();
   const auto go = grad_out.contiguous();
-  const float* P = pts.data_ptr<float>();
-  const float* Cn = cen.data_ptr<float>();
-  const int64_t* I = ix.data_ptr<int64_t>();
-  check_slots(I, B * S * K, N);
   const int64_t* A = ag.data_ptr<int64_t>();
   const float* G = go.data_ptr<float>();
   const int64_t threads = at::get_num_threads();
@@ -247,7 +237,7 @@ std::vector<at::Tensor> neighbour_mlp_max_backward_cpu(const at::Tensor& points,
       const int64_t Kw = static_cast<int64_t>(lanes.size());
       if (Kw == 0) continue;
       gather_inputs(P + b * N * D, N, D, Cn + bs_ * 3, lane_slots.data(), Kw, x.data());
-      forward_slots(net, w, x.data(), Kw, z.data(), a.data());
+      forward_slots(net, x.data(), Kw, z.data(), a.data());
       // the gradient reaching each slot: the channels it won, through the last ReLU
       int64_t off = net.total - C;
       for (int64_t o = 0; o < C; ++o) {
@@ -275,7 +265,7 @@ std::vector<at::Tensor> neighbour_mlp_max_backward_cpu(const at::Tensor& points,
           }
         }
         if (l == 0) break;
-        const float* W = w[l];
+        const float* W = net.w[l];
         for (int64_t i = 0; i < ni; ++i) {
           float* __restrict pi = prev.data() + i * Kw;
           for (int64_t j = 0; j < Kw; ++j) pi[j] = 0.f;
