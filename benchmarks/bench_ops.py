@@ -9,8 +9,10 @@ the reference and the peak memory of one call:
 * finest cost volume: ref 16 x 224 (the level-0 points of frame 0), 3584 query points
   (frame 1's level-0 points projected into it), kernel 11 x 41, k = 6, no distance limit.
 
-Also: ``range_scatter`` (the projection's scatter) and ``gather_points`` against a
-plain copy of the same number of bytes (the bound any gather kernel could reach).
+Also: ``range_scatter`` (the projection's scatter), ``shift_overlap`` (the BEV search's
+correlation: scan 0's structure map rotated by 240 yaws against scan 5's, shifts of up to 16
+cells) and ``gather_points`` against a plain copy of the same number of bytes (the bound any
+gather kernel could reach).
 
 Usage::
 
@@ -62,6 +64,24 @@ def cases(device: torch.device):
         ref=lvl0, centers=pix[None], query=pts1[None], kernel=(11, 41), k=6, max_dist=None)
 
 
+def rotated_structure_maps(yaws: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scan 5's BEV structure map (1, 80, 80) and scan 0's rotated by ``yaws`` yaws (1, yaws, 80, 80)."""
+    maps = []
+    for frame in (0, 5):
+        xyz = torch.from_numpy(kitti_scan(frame)[:, :3].copy())[None]
+        maps.append(lidarreg.layers.bev_search.bev_structure_map(xyz, torch.ones(xyz.shape[:2], dtype=torch.bool)) > 0)
+    G = maps[0].shape[-1]
+    ii, jj = torch.nonzero(maps[0][0], as_tuple=True)
+    x, y = ii.float() + 0.5 - G / 2, jj.float() + 0.5 - G / 2
+    a = torch.arange(yaws)[:, None] * (2 * torch.pi / yaws)
+    ri = torch.floor(torch.cos(a) * x - torch.sin(a) * y + G / 2).long()
+    rj = torch.floor(torch.sin(a) * x + torch.cos(a) * y + G / 2).long()
+    ok = (ri >= 0) & (ri < G) & (rj >= 0) & (rj < G)
+    kernels = torch.zeros(yaws, G, G, dtype=torch.bool)
+    kernels[torch.arange(yaws)[:, None].expand_as(ri)[ok], ri[ok], rj[ok]] = True
+    return maps[1], kernels[None]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=9)
@@ -107,6 +127,19 @@ def main() -> int:
         base = ms if be == "reference" else base
         results.append(dict(op="range_scatter", case=f"{pts.shape[0]} points -> 64x1792", backend=be, ms=ms,
                             speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
+
+    # shift_overlap: the BEV search's 240 rotated structure maps against the target's
+    image, kernels = rotated_structure_maps(240)
+    image, kernels = image.to(device), kernels.to(device)
+    outs = {}
+    for be in [b for b in backends if b in ("reference", "cpu")]:
+        fn = lambda: lidarreg_ops.shift_overlap(image, kernels, 16, backend=be)  # noqa: E731
+        ms = median_ms(fn, device, repeat=args.repeat)
+        base = ms if be == "reference" else base
+        outs[be] = fn()
+        results.append(dict(op="shift_overlap", case=f"80x80 maps, 240 yaws, {int(kernels.sum()) // 240} cells, S=16",
+                            backend=be, ms=ms, speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
+    results[-1]["identical"] = all(torch.equal(o, outs["reference"]) for o in outs.values())
 
     # gather_points vs a copy of the same bytes: the bound for any gather kernel
     feats = torch.randn(1, 3584, 64, device=device)

@@ -9,6 +9,7 @@ implementations:
 | ``range_scatter`` | ``reference.range_scatter`` | C++/OpenMP kernel | CUDA kernel | ``None``, ``"reference"``, ``"cpu"``, ``"cuda"`` |
 | ``knn_points``, ``radius_search`` | ``reference.knn`` | none (``"cpu"`` runs scipy's cKDTree) | none (``"cuda"`` runs KeOps) | ``None``, ``"reference"``, ``"cpu"``, ``"cuda"``, ``"keops"`` |
 | ``neighbour_mlp_max`` | ``reference.neighbour_mlp_max`` | C++/OpenMP kernel (forward and backward) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
+| ``shift_overlap`` | ``reference.shift_overlap`` | C++/OpenMP kernel (sparse kernels) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``gather_points`` | none (the op is plain PyTorch) | none | none | none |
 
 The references (:mod:`lidarreg_ops.reference`) are plain PyTorch on any device: the
@@ -24,6 +25,7 @@ from .gather import gather_points
 from .knn import knn_points, radius_search
 from .neighbour_mlp_max import neighbour_mlp_max
 from .range_scatter import range_scatter
+from .shift_overlap import shift_overlap
 from .window_select_k import window_select_k
 
 __all__ = [
@@ -39,5 +41,6 @@ __all__ = [
     "neighbour_mlp_max",
     "radius_search",
     "range_scatter",
+    "shift_overlap",
     "window_select_k",
 ]

@@ -26,6 +26,7 @@ LIB.define(
     "neighbour_mlp_max_backward(Tensor points, Tensor centers, Tensor idx, Tensor arg, Tensor grad_out, "
     "Tensor[] weights, Tensor[] biases) -> Tensor[]"
 )
+LIB.define("shift_overlap(Tensor image, Tensor kernels, int max_shift) -> Tensor")
 
 
 @torch.library.register_fake("lidarreg::window_select_k")
@@ -54,6 +55,12 @@ def _neighbour_mlp_max_backward_fake(points, centers, idx, arg, grad_out, weight
     for w, b in zip(weights, biases):
         out += [w.new_empty(w.shape), b.new_empty(b.shape)]
     return out
+
+
+@torch.library.register_fake("lidarreg::shift_overlap")
+def _shift_overlap_fake(image, kernels, max_shift):
+    n = 2 * max_shift + 1
+    return image.new_empty((kernels.shape[0], kernels.shape[1], n, n), dtype=torch.int32)
 
 
 def has_kernel(op: str, device_type: str) -> bool:

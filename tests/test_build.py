@@ -100,6 +100,8 @@ def test_registered_ops_pass_opcheck():
     out, arg = torch.ops.lidarreg.neighbour_mlp_max(pts, cen, idx, ws, bs)
     torch.library.opcheck(torch.ops.lidarreg.neighbour_mlp_max_backward.default,
                           (pts, cen, idx, arg, torch.rand(2, 5, 2), ws, bs))
+    torch.library.opcheck(torch.ops.lidarreg.shift_overlap.default,
+                          (torch.rand(2, 6, 7) < 0.5, torch.rand(2, 3, 6, 7) < 0.3, 2))
 
 
 def test_torch_compile_and_export_see_the_custom_op():

@@ -39,6 +39,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lidarreg_ops import shift_overlap
+
 from ..geometry import matrix_to_quat, quat_mul, quat_to_matrix
 from .checks import check_mask, check_tensor
 from .ground import ground_plane, level_rotation
@@ -176,15 +178,11 @@ class BEVPoseSearch(nn.Module):
         rj = torch.floor((yr + self.extent) / c).long()
         inside = (ri >= 0) & (ri < G) & (rj >= 0) & (rj < G)
         k = (b_idx[:, None] * Y + torch.arange(Y, device=smap.device)[None]).expand_as(ri)
-        rotated = torch.zeros(B * Y * G * G + 1, device=smap.device)  # the last cell takes what falls outside
-        rotated[torch.where(inside, k * G * G + ri * G + rj, B * Y * G * G)] = 1.0
-        rotated = rotated[:-1]
-        # correlate every rotated source map with its target map over the shifts, one pair at a
-        # time (a grouped convolution takes a slow path on the CPU: 220x slower for two pairs;
-        # an FFT correlation was no faster for the 240 yaws of a pair)
-        target = F.pad(tmap[:, None], (S, S, S, S))  # (B, 1, G + 2S, G + 2S)
-        kernels = rotated.view(B, Y, 1, G, G)
-        score = torch.stack([F.conv2d(target[b:b + 1], kernels[b])[0] for b in range(B)])  # (B, Y, 2S+1, 2S+1)
+        rotated = torch.zeros(B * Y * G * G + 1, dtype=torch.bool, device=smap.device)  # the last cell takes what falls outside
+        rotated[torch.where(inside, k * G * G + ri * G + rj, B * Y * G * G)] = True
+        # count, for every yaw and shift, the rotated source cells that land on target structure
+        # (exact integer counts: the sparse kernel visits the ~10 % set cells only)
+        score = shift_overlap(tmap > 0, rotated[:-1].view(B, Y, G, G), S).float()  # (B, Y, 2S+1, 2S+1)
         flat = score.flatten(1)
         best, arg = flat.max(1)
         yi, rem = arg // ((2 * S + 1) ** 2), arg % ((2 * S + 1) ** 2)
