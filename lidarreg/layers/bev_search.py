@@ -71,11 +71,13 @@ def bev_structure_map(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, extent: f
     B = xyz.shape[0]
     G = int(round(2 * extent / cell))
     p = xyz.detach().float()
-    ij = torch.floor((p[..., :2] + extent) / cell).long()
-    ok = mask & (ij >= 0).all(-1) & (ij < G).all(-1) & torch.isfinite(p).all(-1)
-    batch = torch.arange(B, device=p.device)[:, None].expand_as(ok)
+    N = p.shape[1]
+    v = (p[..., :2] + extent) / cell  # the cell is floor(v): inside the grid exactly when 0 <= v < G (not NaN)
+    inside = (v >= 0) & (v < G)
+    ok = mask & inside[..., 0] & inside[..., 1] & torch.isfinite(p[..., 2])
     sel = ok.reshape(-1).nonzero().squeeze(1)
-    lin = (batch * G * G + ij[..., 0] * G + ij[..., 1]).reshape(-1).index_select(0, sel)
+    ij = torch.floor(v.reshape(-1, 2).index_select(0, sel)).long()
+    lin = torch.div(sel, N, rounding_mode="floor") * (G * G) + ij[:, 0] * G + ij[:, 1]
     z = p[..., 2].reshape(-1).index_select(0, sel)
     hi = torch.full((B * G * G,), -math.inf, device=p.device).scatter_reduce(0, lin, z, "amax")
     lo = torch.full((B * G * G,), math.inf, device=p.device).scatter_reduce(0, lin, z, "amin")

@@ -73,13 +73,13 @@ def ground_plane(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, r_min: float =
     B = xyz.shape[0]
     p = xyz.detach().float()
     G = int(math.ceil(2 * r_max / cell))
+    N = p.shape[1]
     r = p[..., :2].norm(dim=-1)
-    ok = mask & (r >= r_min) & (r < r_max) & torch.isfinite(p).all(-1)
-    ij = torch.floor((p[..., :2] + r_max) / cell).long().clamp(0, G - 1)
-    batch = torch.arange(B, device=p.device)[:, None].expand_as(ok)
+    ok = mask & (r >= r_min) & (r < r_max) & torch.isfinite(p[..., 2])  # r < r_max: x and y are finite
     sel = ok.reshape(-1).nonzero().squeeze(1)  # the points within the ring of cells, in order
-    lin = (batch * G * G + ij[..., 0] * G + ij[..., 1]).reshape(-1).index_select(0, sel)
-    pts, pts_batch = p.reshape(-1, 3).index_select(0, sel), batch.reshape(-1).index_select(0, sel)
+    pts, pts_batch = p.reshape(-1, 3).index_select(0, sel), torch.div(sel, N, rounding_mode="floor")
+    ij = torch.floor((pts[:, :2] + r_max) / cell).long().clamp(0, G - 1)
+    lin = pts_batch * (G * G) + ij[:, 0] * G + ij[:, 1]
     z = torch.full((B * G * G,), math.inf, device=p.device).scatter_reduce(0, lin, pts[:, 2], "amin")
     z = z.view(B, G * G)
     has = torch.isfinite(z)
@@ -108,12 +108,12 @@ def ground_plane(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, r_min: float =
         c = coef.index_select(0, pts_batch)
         plane = pts[:, 0] * c[:, 0] + pts[:, 1] * c[:, 1] + c[:, 2]
         near = ((pts[:, 2] - plane).abs() < _FINAL_BAND).nonzero().squeeze(1)
-        sums = torch.zeros(B * G * G, 4, device=p.device).index_add_(
-            0, lin.index_select(0, near),
-            torch.cat([pts.index_select(0, near), torch.ones(near.numel(), 1, device=p.device)], 1))
-        sums = sums.view(B, G * G, 4)
-        n_pts = sums[..., 3]
-        mean = sums[..., :3] / n_pts.clamp_min(1.0)[..., None]
+        cell_of, near_pts = lin.index_select(0, near), pts.index_select(0, near)
+        # per-cell sums, a coordinate at a time (a 1-D index_add runs 2x faster than one of rows)
+        sums = torch.stack([torch.zeros(B * G * G, device=p.device).index_add_(0, cell_of, near_pts[:, i].contiguous())
+                            for i in range(3)], -1).view(B, G * G, 3)
+        n_pts = torch.bincount(cell_of, minlength=B * G * G).to(sums.dtype).view(B, G * G)
+        mean = sums / n_pts.clamp_min(1.0)[..., None]
         cells = torch.stack([mean[..., 0], mean[..., 1], torch.ones_like(n_pts)], -1)
         coef, count = fit(cells, mean[..., 2], (n_pts > 0).float(), coef)
     valid = count >= min_cells
