@@ -464,13 +464,15 @@ class BijectiveAssociation(nn.Module):
         src_mask = check_image_mask(src_mask, "src_mask", src_feat)
         tgt_mask = check_image_mask(tgt_mask, "tgt_mask", tgt_feat)
 
-        s, t = src_feat, tgt_feat
+        # both frames go through each (shared) block as one batch: (2B, h, w, C), source first
+        B = src_feat.shape[0]
+        x, mask = torch.cat([src_feat, tgt_feat]), torch.cat([src_mask, tgt_mask])
+        other_mask = torch.cat([tgt_mask, src_mask])
         for i in range(self.depth):
-            blk = self.self_blocks[i]
-            s, t = blk(s, src_mask), blk(t, tgt_mask)
-            if self.cross_blocks is not None:
-                cross = self.cross_blocks[i]
-                s, t = cross(s, src_mask, t, tgt_mask), cross(t, tgt_mask, s, src_mask)
+            x = self.self_blocks[i](x, mask)
+            if self.cross_blocks is not None:  # the source attends to the target and vice versa
+                x = self.cross_blocks[i](x, mask, torch.cat([x[B:], x[:B]]), other_mask)
+        s, t = x[:B], x[B:]
 
         src_xyz = torch.where(src_mask.unsqueeze(-1), src_xyz, torch.zeros((), dtype=src_xyz.dtype, device=src_xyz.device))
         tgt_xyz = torch.where(tgt_mask.unsqueeze(-1), tgt_xyz, torch.zeros((), dtype=tgt_xyz.dtype, device=tgt_xyz.device))

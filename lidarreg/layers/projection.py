@@ -57,13 +57,16 @@ class RingRecoveryError(ValueError):
 
 
 def _scan_angles(xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Float64 geometry of (N, 3) points, computed once per cloud: ``x`` (non-finite points
-    zeroed), ``finite`` (N,) bool, azimuth ``atan2(y, x)`` and elevation
-    ``atan2(z, hypot(x, y))`` in radians."""
-    finite = torch.isfinite(xyz).all(1)
-    x = torch.where(finite[:, None], xyz.double(), 0.0)
-    az = torch.atan2(x[:, 1], x[:, 0])
-    elev = torch.atan2(x[:, 2], torch.hypot(x[:, 0], x[:, 1]))
+    """Float64 geometry of (N, 3) points, computed once per cloud: ``x`` (3, N), the coordinates
+    as contiguous rows (non-finite points zeroed; the element-wise kernels run vectorised on
+    contiguous rows, not on the strided columns of an (N, 3) tensor), ``finite`` (N,) bool,
+    azimuth ``atan2(y, x)`` and elevation ``atan2(z, hypot(x, y))`` in radians."""
+    x = torch.empty(3, xyz.shape[0], dtype=torch.float64, device=xyz.device).copy_(xyz.t())
+    finite = torch.isfinite(x[0]) & torch.isfinite(x[1]) & torch.isfinite(x[2])
+    if not bool(finite.all()):
+        x = torch.where(finite, x, 0.0)
+    az = torch.atan2(x[1], x[0])
+    elev = torch.atan2(x[2], torch.hypot(x[0], x[1]))
     return x, finite, az, elev
 
 
@@ -165,8 +168,8 @@ def recover_rings(xyz: torch.Tensor, max_rings: int | None = None) -> torch.Tens
 def _rings_from_order(geometry: tuple, max_rings: int | None) -> torch.Tensor:
     """:func:`recover_rings` on the :func:`_scan_angles` of a cloud."""
     x, finite, az, elev = geometry
-    usable = finite & (x[:, :2] != 0).any(1)
-    ring = torch.full((x.shape[0],), -1, dtype=torch.long, device=x.device)
+    usable = finite & ((x[0] != 0) | (x[1] != 0))
+    ring = torch.full((x.shape[1],), -1, dtype=torch.long, device=x.device)
     sel = usable.nonzero().squeeze(1)  # (one search for the three selections below)
     if sel.numel() < 2:
         ring[sel] = 0
@@ -328,8 +331,8 @@ class RangeProjection(nn.Module):
         :func:`_scan_angles` of one cloud."""
         s = self.sensor
         x, finite, az, elev = geometry
-        r2 = x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1]
-        r2 = r2 + x[:, 2] * x[:, 2]
+        r2 = x[0] * x[0] + x[1] * x[1]
+        r2 = r2 + x[2] * x[2]
         rng = torch.sqrt(r2)
         code = torch.where(rng > s.max_range, _RANGE, _OK).to(torch.int8)
         code = torch.where((r2 == 0) | (rng <= s.min_range), _ORIGIN, code)
