@@ -9,7 +9,9 @@ Prints, for ``regformer_pp_kitti`` (eval mode, no grad) on
 * the peak memory of one forward, and the parameter count;
 * the forward time at a custom 128 x 3584 sensor against 64 x 1792 (bar: <= 5 for 4x pixels);
 * ``register()`` of the bundled weights end to end (projection included) against GICP on the
-  same pair, alternated run by run: the medians and their ratio (bar: <= 1.0).
+  same pair, alternated run by run: the medians and their ratio (bar: <= 1.0), and KISS-ICP's
+  registration of the pair (:class:`lidarreg.evaluation.baselines.KissICPRegistration`, the
+  target as its voxel map) in the same alternation when kiss-icp is installed.
 
 On a GPU (``--device cuda``): CUDA-synchronised timing after warm-up, fp32 and bf16.
 
@@ -113,7 +115,15 @@ def main() -> int:
         src64, tgt64 = src[:, :3].astype(np.float64), tgt[:, :3].astype(np.float64)
         bundled = recipes.load_pretrained().eval()
         bundled.register(src, tgt)
-        t_net, t_gicp = [], []
+        kiss = None
+        try:
+            from lidarreg.evaluation.baselines import KissICPRegistration
+
+            kiss = KissICPRegistration(num_threads=args.threads)
+            kiss(src64, tgt64)
+        except ImportError as err:
+            print(f"KISS-ICP not timed: {err}", file=sys.stderr)
+        t_net, t_gicp, t_kiss = [], [], []
         for _ in range(max(args.repeat, 5)):
             t0 = time.perf_counter()
             bundled.register(src, tgt)
@@ -122,9 +132,16 @@ def main() -> int:
             small_gicp.align(tgt64, src64, registration_type="GICP", downsampling_resolution=0.25,
                              num_threads=args.threads)
             t_gicp.append(1e3 * (time.perf_counter() - t0))
+            if kiss is not None:
+                t0 = time.perf_counter()
+                kiss(src64, tgt64)
+                t_kiss.append(1e3 * (time.perf_counter() - t0))
         res["bundled_register_ms"] = statistics.median(t_net)
         res["bundled_gicp_ms"] = statistics.median(t_gicp)
         res["bundled_ratio_to_gicp"] = res["bundled_register_ms"] / res["bundled_gicp_ms"]
+        if t_kiss:
+            res["bundled_kiss_icp_ms"] = statistics.median(t_kiss)
+            res["bundled_ratio_to_kiss_icp"] = res["bundled_register_ms"] / res["bundled_kiss_icp_ms"]
         res["bundled_output_level"] = bundled.config.output_level
     res["translation_gicp"] = T_gicp[:3, 3].round(3).tolist()
     res["translation_net_untrained"] = T_net[:3, 3].round(3).tolist()
@@ -146,6 +163,9 @@ def main() -> int:
     if "bundled_register_ms" in res:
         print(f"bundled register() (output level {res['bundled_output_level']}) {res['bundled_register_ms']:7.1f} ms   "
               f"GICP alternated {res['bundled_gicp_ms']:.1f} ms   ratio {res['bundled_ratio_to_gicp']:.2f}   (bar <= 1.0)")
+    if "bundled_kiss_icp_ms" in res:
+        print(f"KISS-ICP (pair: target as the map, {args.threads} threads) alternated with them "
+              f"{res['bundled_kiss_icp_ms']:.1f} ms   ratio register / KISS-ICP {res['bundled_ratio_to_kiss_icp']:.2f}")
     return 0
 
 
