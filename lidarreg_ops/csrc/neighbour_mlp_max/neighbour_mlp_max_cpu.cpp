@@ -5,12 +5,14 @@
 //   a_j = ReLU(W_L ... ReLU(W_1 x_j + b_1) ... + b_L)
 //   out[b, s, c] = max_j a_j[c]  (0 without a valid slot), arg[b, s, c] = the first slot of the max
 // The per-neighbour activations are never stored: the backward recomputes the MLP for the
-// slots that won a channel and back-propagates into the parameters only.
+// slots that won a channel (those of a block of centres side by side) and back-propagates
+// into the parameters only.
 // Weights in nn.Linear's layout: (out, in) row-major.
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 #include <torch/types.h>
 
+#include <algorithm>
 #include <limits>
 #include <vector>
 
@@ -210,40 +212,62 @@ std::vector<at::Tensor> neighbour_mlp_max_backward_cpu(const at::Tensor& points,
   std::vector<std::vector<double>> acc(threads, std::vector<double>(n_par, 0.0));
   int64_t max_w = 0;
   for (auto wd : net.width) max_w = std::max(max_w, wd);
-  at::parallel_for(0, B * S, 16, [&](int64_t begin, int64_t end) {
+  // the winning slots of kBlock centres at a time are recomputed side by side (one lane per
+  // (centre, slot) that won a channel with a gradient): long, vectorised loops over the lanes,
+  // and one accumulation into the double sums per block
+  constexpr int64_t kBlock = 32;
+  const int64_t max_lanes = kBlock * std::min(K, C);
+  at::parallel_for(0, B * S, kBlock, [&](int64_t begin, int64_t end) {
     std::vector<double>& g = acc[at::get_thread_num()];
-    std::vector<float> x(D * K), z(net.total * K), a(net.total * K), delta(max_w * K), prev(max_w * K);
-    std::vector<int64_t> lanes, lane_slots;
-    lanes.reserve(C);
-    lane_slots.reserve(C);
-    for (int64_t bs_ = begin; bs_ < end; ++bs_) {
-      const int64_t b = bs_ / S;
-      const int64_t* slots = I + bs_ * K;
-      const int64_t* arg_row = A + bs_ * C;
-      const float* g_row = G + bs_ * C;
-      // only the slots that won a channel with a gradient are recomputed, side by side
-      lanes.clear();
-      lane_slots.clear();
-      for (int64_t o = 0; o < C; ++o) {
-        const int64_t j = arg_row[o];
-        if (j < 0 || j >= K || g_row[o] == 0.f || slots[j] < 0) continue;
-        bool seen = false;
-        for (int64_t q : lanes) seen = seen || q == j;
-        if (!seen) {
-          lanes.push_back(j);
-          lane_slots.push_back(slots[j]);
+    std::vector<float> x(D * max_lanes), z(net.total * max_lanes), a(net.total * max_lanes),
+        delta(max_w * max_lanes), prev(max_w * max_lanes);
+    std::vector<int64_t> lane_centre, lane_slot, lane_point, row_lanes;
+    lane_centre.reserve(max_lanes);
+    lane_slot.reserve(max_lanes);
+    lane_point.reserve(max_lanes);
+    for (int64_t start = begin; start < end; start += kBlock) {
+      const int64_t stop = std::min(end, start + kBlock);
+      lane_centre.clear();
+      lane_slot.clear();
+      lane_point.clear();
+      for (int64_t bs_ = start; bs_ < stop; ++bs_) {
+        const int64_t* slots = I + bs_ * K;
+        const int64_t* arg_row = A + bs_ * C;
+        const float* g_row = G + bs_ * C;
+        const size_t first = lane_slot.size();
+        for (int64_t o = 0; o < C; ++o) {
+          const int64_t j = arg_row[o];
+          if (j < 0 || j >= K || g_row[o] == 0.f || slots[j] < 0) continue;
+          bool seen = false;
+          for (size_t q = first; q < lane_slot.size(); ++q) seen = seen || lane_slot[q] == j;
+          if (!seen) {
+            lane_centre.push_back(bs_);
+            lane_slot.push_back(j);
+            lane_point.push_back(slots[j]);
+          }
         }
       }
-      const int64_t Kw = static_cast<int64_t>(lanes.size());
+      const int64_t Kw = static_cast<int64_t>(lane_slot.size());
       if (Kw == 0) continue;
-      gather_inputs(P + b * N * D, N, D, Cn + bs_ * 3, lane_slots.data(), Kw, x.data());
+      for (int64_t q = 0; q < Kw; ++q) {  // the inputs of every lane, channel-major: x[d * Kw + q]
+        const int64_t bs_ = lane_centre[q];
+        const float* pt = P + ((bs_ / S) * N + lane_point[q]) * D;
+        const float* c = Cn + bs_ * 3;
+        x[0 * Kw + q] = pt[0] - c[0];
+        x[1 * Kw + q] = pt[1] - c[1];
+        x[2 * Kw + q] = pt[2] - c[2];
+        for (int64_t d = 3; d < D; ++d) x[d * Kw + q] = pt[d];
+      }
       forward_slots(net, x.data(), Kw, z.data(), a.data());
-      // the gradient reaching each slot: the channels it won, through the last ReLU
+      // the gradient reaching each lane: the channels its slot won, through the last ReLU
       int64_t off = net.total - C;
       for (int64_t o = 0; o < C; ++o) {
         float* d = delta.data() + o * Kw;
         const float* zo = z.data() + (off + o) * Kw;
-        for (int64_t q = 0; q < Kw; ++q) d[q] = (arg_row[o] == lanes[q] && zo[q] > 0.f) ? g_row[o] : 0.f;
+        for (int64_t q = 0; q < Kw; ++q) {
+          const int64_t bs_ = lane_centre[q];
+          d[q] = (A[bs_ * C + o] == lane_slot[q] && zo[q] > 0.f) ? G[bs_ * C + o] : 0.f;
+        }
       }
       for (int64_t l = L - 1; l >= 0; --l) {
         const int64_t ni = net.width[l], no = net.width[l + 1];
@@ -253,7 +277,7 @@ std::vector<at::Tensor> neighbour_mlp_max_backward_cpu(const at::Tensor& points,
         double* gb = g.data() + b_off[l];
         for (int64_t o = 0; o < no; ++o) {
           const float* __restrict d = delta.data() + o * Kw;
-          // a centre's few lanes are summed in float, the centres in double
+          // a block's lanes are summed in float, the blocks in double
           float sb = 0.f;
           for (int64_t j = 0; j < Kw; ++j) sb += d[j];
           gb[o] += sb;
