@@ -10,6 +10,7 @@ implementations:
 | ``knn_points``, ``radius_search`` | ``reference.knn`` | none (``"cpu"`` runs scipy's cKDTree) | none (``"cuda"`` runs KeOps) | ``None``, ``"reference"``, ``"cpu"``, ``"cuda"``, ``"keops"`` |
 | ``neighbour_mlp_max`` | ``reference.neighbour_mlp_max`` | C++/OpenMP kernel (forward and backward) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``shift_overlap`` | ``reference.shift_overlap`` | C++/OpenMP kernel (sparse kernels) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
+| ``slot_max`` | ``reference.slot_max`` | C++/OpenMP kernel (forward and backward) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``gather_points`` | none (the op is plain PyTorch) | none | none | none |
 
 The references (:mod:`lidarreg_ops.reference`) are plain PyTorch on any device: the
@@ -26,6 +27,7 @@ from .knn import knn_points, radius_search
 from .neighbour_mlp_max import neighbour_mlp_max
 from .range_scatter import range_scatter
 from .shift_overlap import shift_overlap
+from .slot_max import slot_max
 from .window_select_k import window_select_k
 
 __all__ = [
@@ -42,5 +44,6 @@ __all__ = [
     "radius_search",
     "range_scatter",
     "shift_overlap",
+    "slot_max",
     "window_select_k",
 ]

@@ -55,6 +55,7 @@ _EXTENSIONS: dict[str, dict] = {
             "range_scatter/range_scatter_cpu.cpp",
             "neighbour_mlp_max/neighbour_mlp_max_cpu.cpp",
             "shift_overlap/shift_overlap_cpu.cpp",
+            "slot_max/slot_max_cpu.cpp",
         ],
         # no FP contraction: the kernels must round exactly like the reference
         "extra_cflags": ["-O3", "-fopenmp", "-ffp-contract=off"],

@@ -27,6 +27,8 @@ LIB.define(
     "Tensor[] weights, Tensor[] biases) -> Tensor[]"
 )
 LIB.define("shift_overlap(Tensor image, Tensor kernels, int max_shift) -> Tensor")
+LIB.define("slot_max(Tensor x) -> (Tensor, Tensor)")
+LIB.define("slot_max_backward(Tensor grad, Tensor index, int k) -> Tensor")
 
 
 @torch.library.register_fake("lidarreg::window_select_k")
@@ -61,6 +63,18 @@ def _neighbour_mlp_max_backward_fake(points, centers, idx, arg, grad_out, weight
 def _shift_overlap_fake(image, kernels, max_shift):
     n = 2 * max_shift + 1
     return image.new_empty((kernels.shape[0], kernels.shape[1], n, n), dtype=torch.int32)
+
+
+@torch.library.register_fake("lidarreg::slot_max")
+def _slot_max_fake(x):
+    n, _, C = x.shape
+    return x.new_empty((n, C)), x.new_empty((n, C), dtype=torch.long)
+
+
+@torch.library.register_fake("lidarreg::slot_max_backward")
+def _slot_max_backward_fake(grad, index, k):
+    n, C = grad.shape
+    return grad.new_empty((n, k, C))
 
 
 def has_kernel(op: str, device_type: str) -> bool:

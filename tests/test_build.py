@@ -102,6 +102,9 @@ def test_registered_ops_pass_opcheck():
                           (pts, cen, idx, arg, torch.rand(2, 5, 2), ws, bs))
     torch.library.opcheck(torch.ops.lidarreg.shift_overlap.default,
                           (torch.rand(2, 6, 7) < 0.5, torch.rand(2, 3, 6, 7) < 0.3, 2))
+    torch.library.opcheck(torch.ops.lidarreg.slot_max.default, (torch.randn(5, 3, 4),))
+    torch.library.opcheck(torch.ops.lidarreg.slot_max_backward.default,
+                          (torch.randn(5, 4), torch.randint(0, 3, (5, 4)), 3))
 
 
 def test_torch_compile_and_export_see_the_custom_op():

@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lidarreg_ops import window_select_k
+from lidarreg_ops import slot_max, window_select_k
 
 from ..geometry import compose_qt, quat_rotate
 from .checks import check_distance, check_positive_int, check_tensor, check_widths, to_pair
@@ -222,8 +222,9 @@ class SetUpConv(nn.Module):
         first = nbrs.gather(-1, nb.to(torch.uint8).argmax(-1, keepdim=True))
         h = self.mlp[1](rows.gather(y, torch.where(nb, nbrs, first)) + z.unsqueeze(-2))  # (n, k, m), in place
         # max with the index of the winner: its backward writes the gradient to the winners
-        # (amax's spreads it over ties, an (n, k, C) comparison; ties here are the repeats)
-        h = self.mlp.forward_from(h, 2).max(-2).values  # (n, C)
+        # (amax's spreads it over ties, an (n, k, C) comparison; ties here are the repeats);
+        # slot_max is torch.max(dim=-2) in one pass
+        h = slot_max(self.mlp.forward_from(h, 2))[0]  # (n, C)
         h = rows.scatter(torch.where(nb.any(-1, keepdim=True), h, torch.zeros((), dtype=h.dtype, device=h.device)))
         if self.fine_channels:
             h = torch.cat([h, zero_invalid(fine_feat, fine_mask)], -1)
