@@ -76,17 +76,18 @@ def _laser_major_rings(az: torch.Tensor, elev: torch.Tensor, max_rings: int | No
     ``az``, ``elev``: (n,) azimuth and elevation (radians) of the usable points in scan order.
     """
     step = torch.remainder(torch.diff(az) + math.pi, 2 * math.pi) - math.pi
-    jumps = float((step.abs() > _MAX_JUMP).double().mean())
+    jumps = int(torch.count_nonzero(step.abs() > _MAX_JUMP)) / max(step.numel(), 1)
     if jumps > _MAX_JUMP_FRACTION:
         return None, f"{100 * jumps:.1f}% of consecutive points are more than 5 degrees apart in azimuth"
     # the sign of the (lower) median step, without a selection: s_m >= 0 for m = (n - 1) // 2
     # exactly when at most m steps are negative
     direction = 1.0 if int((step < 0).sum()) <= (step.numel() - 1) // 2 else -1.0
-    phase = torch.cat([step.new_zeros(1), torch.cumsum(step * direction, 0)])
+    phase = step.new_zeros(step.numel() + 1)
+    torch.cumsum(step if direction > 0 else -step, 0, out=phase[1:])
     # a laser's points are contiguous: once the phase has crossed a turn, points that
-    # jitter back across it stay in the new ring (cummax keeps the rings monotone)
+    # jitter back across it stay in the new ring (cummax keeps the rings monotone; the
+    # first point's phase is 0, its ring 0)
     r = torch.cummax(torch.floor(phase / (2 * math.pi)).long(), 0).values
-    r = r - r[0]
     count = int(r.max()) + 1
     if count > 1:
         r = _refine_splits(elev, r)
@@ -104,12 +105,13 @@ def _refine_splits(elev: torch.Tensor, r: torch.Tensor, reach: int = 4) -> torch
     """
     n = elev.shape[0]
     starts = torch.nonzero(torch.diff(r)).flatten() + 1  # first point of each new ring
-    jump = torch.cat([elev.new_zeros(1), (torch.diff(elev)).abs()])  # jump[i]: between i-1 and i
     offsets = torch.arange(-reach, reach + 1, device=elev.device)
     cand = (starts[:, None] + offsets).clamp(1, n - 1)
-    best = cand.gather(1, jump[cand].argmax(1, keepdim=True)).flatten()
+    jump = (elev[cand] - elev[cand - 1]).abs()  # the elevation jump between each candidate and its predecessor
+    best = cand.gather(1, jump.argmax(1, keepdim=True)).flatten()
     best = torch.cummax(best, 0).values  # keep the boundaries in order
-    return torch.searchsorted(best, torch.arange(n, device=elev.device), right=True)
+    # the ring of point i: the number of boundaries at or before it
+    return torch.cumsum(torch.bincount(best, minlength=n)[:n], 0)
 
 
 def _firing_major_rings(az: torch.Tensor, usable: torch.Tensor, lasers: int) -> tuple[torch.Tensor | None, str]:
