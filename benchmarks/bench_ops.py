@@ -11,8 +11,12 @@ the reference and the peak memory of one call:
 
 Also: ``range_scatter`` (the projection's scatter), ``shift_overlap`` (the BEV search's
 correlation: scan 0's structure map rotated by 240 yaws against scan 5's, shifts of up to 16
-cells) and ``gather_points`` against a plain copy of the same number of bytes (the bound any
+cells), ``slot_max`` (the finest set upconv's pooling, forward and backward, against
+``torch.max``) and ``gather_points`` against a plain copy of the same number of bytes (the bound any
 gather kernel could reach).
+
+The process lets malloc keep freed memory (:func:`lidarreg.runtime.keep_freed_memory`), as
+the ``lidarreg`` commands and the trainer do.
 
 Usage::
 
@@ -34,6 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import lidarreg  # noqa: E402
 import lidarreg_ops  # noqa: E402
+from lidarreg.runtime import keep_freed_memory  # noqa: E402
 from lidarreg_ops import _build  # noqa: E402
 
 from _common import kitti_scan, median_ms, peak_memory_mib, print_table  # noqa: E402
@@ -91,6 +96,7 @@ def main() -> int:
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as the lidarreg commands and the trainer: no fresh pages for every large tensor
     device = torch.device(args.device)
     backends = ["reference"]
     if device.type == "cpu":
@@ -139,6 +145,25 @@ def main() -> int:
         outs[be] = fn()
         results.append(dict(op="shift_overlap", case=f"80x80 maps, 240 yaws, {int(kernels.sum()) // 240} cells, S=16",
                             backend=be, ms=ms, speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
+    results[-1]["identical"] = all(torch.equal(o, outs["reference"]) for o in outs.values())
+
+    # slot_max: the finest set upconv's (13019, 8, 64) neighbourhoods (three slots repeat the
+    # first, as the upconv pads), forward and backward, against torch.max
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(13019, 8, 64, generator=g)
+    x[:, 5:] = x[:, :1]
+    x, w = x.to(device), torch.randn(13019, 64, generator=g).to(device)
+    base, outs = None, {}
+    for be in [b for b in backends if b in ("reference", "cpu")]:
+        def fn(be=be):
+            xx = x.clone().requires_grad_()
+            (lidarreg_ops.slot_max(xx, backend=be)[0] * w).sum().backward()
+            return xx.grad
+        ms = median_ms(fn, device, repeat=args.repeat)
+        base = ms if be == "reference" else base
+        outs[be] = fn()
+        results.append(dict(op="slot_max", case="(13019, 8, 64), forward + backward", backend=be, ms=ms,
+                            speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
     results[-1]["identical"] = all(torch.equal(o, outs["reference"]) for o in outs.values())
 
     # gather_points vs a copy of the same bytes: the bound for any gather kernel
