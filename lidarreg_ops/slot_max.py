@@ -53,8 +53,9 @@ def slot_max(x: torch.Tensor, *, backend: str | None = None) -> tuple[torch.Tens
     ``x[i, index[i, c], c]``.
 
     Args:
-        x: (n, k, C) float32 / float64, k >= 1.
-        backend: ``None`` (the C++ kernel for float32 CPU inputs, else the reference),
+        x: (n, k, C) floating point (float32, float64, bfloat16, float16), k >= 1.
+        backend: ``None`` (the C++ kernel for float32 CPU inputs, else the reference: other
+            dtypes, as under autocast, other devices, traced code),
             ``"reference"`` or ``"cpu"``.
 
     Returns:
@@ -64,7 +65,8 @@ def slot_max(x: torch.Tensor, *, backend: str | None = None) -> tuple[torch.Tens
         TypeError / ValueError: wrong dtype or shape.
         BackendUnavailableError: ``backend="cpu"`` where the kernel cannot run.
     """
-    check_tensor("x", x, shape="(n, k, C)", ndim=3, dtypes=(torch.float32, torch.float64))
+    check_tensor("x", x, shape="(n, k, C)", ndim=3,
+                 dtypes=(torch.float32, torch.float64, torch.bfloat16, torch.float16))
     if x.shape[1] < 1:
         raise ValueError(f"x must have at least one slot (n, k >= 1, C), got shape {tuple(x.shape)}")
     if backend is not None and backend not in _CHOICES:

@@ -46,6 +46,8 @@ def test_default_backend_and_float64():
     assert torch.equal(x.grad.sum(1), torch.ones(6, 5, dtype=torch.float64))
     with torch.no_grad():
         assert torch.equal(slot_max(x.float())[0], torch.max(x.float(), 1).values)
+        h = x.bfloat16()  # (autocast's dtype on the CPU): the reference
+        assert torch.equal(slot_max(h)[1], torch.max(h, 1).indices)
 
 
 def test_set_upconv_neighbourhoods_of_a_real_kitti_pair(monkeypatch):
@@ -76,7 +78,7 @@ def test_set_upconv_neighbourhoods_of_a_real_kitti_pair(monkeypatch):
 def test_bad_input_errors():
     with pytest.raises(ValueError, match=r"x must have shape \(n, k, C\)"):
         slot_max(torch.zeros(3, 4))
-    with pytest.raises(TypeError, match="x must have dtype float32, float64"):
+    with pytest.raises(TypeError, match="x must have dtype float32, float64, bfloat16, float16"):
         slot_max(torch.zeros(3, 4, 5, dtype=torch.int64))
     with pytest.raises(ValueError, match="at least one slot"):
         slot_max(torch.zeros(3, 0, 5))
