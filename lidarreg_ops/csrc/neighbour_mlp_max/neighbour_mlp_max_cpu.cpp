@@ -87,10 +87,27 @@ Problem prepare(const at::Tensor& points, const at::Tensor& centers, const at::T
   return q;
 }
 
-// The neighbour slots of a few centres are evaluated together, channel-major ([channel][lane]),
-// so that every multiply-add runs over the lanes (contiguous, vectorised); invalid slots are
+// The K neighbour slots of one centre are evaluated together, channel-major ([channel][slot]),
+// so that every multiply-add runs over the slots (contiguous, vectorised); invalid slots are
 // computed too and ignored by the max. Sums run over the inputs in order from the bias, as
 // a row-by-row evaluation would.
+
+// the inputs of the K slots of centre (b, s): x[d * K + j]
+inline void gather_inputs(const float* P, int64_t N, int64_t D, const float* c, const int64_t* slots, int64_t K,
+                          float* x) {
+  for (int64_t j = 0; j < K; ++j) {
+    const int64_t p = slots[j];
+    if (p < 0) {
+      for (int64_t d = 0; d < D; ++d) x[d * K + j] = 0.f;
+      continue;
+    }
+    const float* pt = P + p * D;
+    x[0 * K + j] = pt[0] - c[0];
+    x[1 * K + j] = pt[1] - c[1];
+    x[2 * K + j] = pt[2] - c[2];
+    for (int64_t d = 3; d < D; ++d) x[d * K + j] = pt[d];
+  }
+}
 
 // forward of the K slots: z and a hold every layer's pre-activations and activations,
 // layer after layer ([channel][slot]); returns the last activations
@@ -133,51 +150,30 @@ std::tuple<at::Tensor, at::Tensor> neighbour_mlp_max_cpu(const at::Tensor& point
   auto arg = at::full({B, S, C}, -1, idx.options());
   float* O = out.data_ptr<float>();
   int64_t* A = arg.data_ptr<int64_t>();
-  // the slots of kCentres centres at a time side by side (longer vectorised loops; every
-  // lane computes exactly what it would alone)
-  constexpr int64_t kCentres = 4;
-  const int64_t lanes = kCentres * K;
   at::parallel_for(0, B * S, 16, [&](int64_t begin, int64_t end) {
-    std::vector<float> x(D * lanes), z(net.total * lanes), a(net.total * lanes);
-    for (int64_t start = begin; start < end; start += kCentres) {
-      const int64_t stop = std::min(end, start + kCentres);
-      const int64_t Kw = (stop - start) * K;
-      for (int64_t q = 0; q < Kw; ++q) {  // lane q: slot q % K of centre start + q / K
-        const int64_t bs_ = start + q / K;
-        const int64_t p = I[bs_ * K + q % K];
-        if (p < 0) {
-          for (int64_t d = 0; d < D; ++d) x[d * Kw + q] = 0.f;
-          continue;
-        }
-        const float* pt = P + ((bs_ / S) * N + p) * D;
-        const float* c = Cn + bs_ * 3;
-        x[0 * Kw + q] = pt[0] - c[0];
-        x[1 * Kw + q] = pt[1] - c[1];
-        x[2 * Kw + q] = pt[2] - c[2];
-        for (int64_t d = 3; d < D; ++d) x[d * Kw + q] = pt[d];
-      }
-      const float* last = forward_slots(net, x.data(), Kw, z.data(), a.data());
-      for (int64_t bs_ = start; bs_ < stop; ++bs_) {
-        const int64_t* slots = I + bs_ * K;
-        bool any = false;
-        for (int64_t j = 0; j < K; ++j) any = any || slots[j] >= 0;
-        if (!any) continue;  // out 0, arg -1 (as initialised)
-        const int64_t lane0 = (bs_ - start) * K;
-        float* out_row = O + bs_ * C;
-        int64_t* arg_row = A + bs_ * C;
-        for (int64_t o = 0; o < C; ++o) {
-          const float* lo = last + o * Kw + lane0;
-          float best = -std::numeric_limits<float>::infinity();
-          int64_t arg_o = -1;
-          for (int64_t j = 0; j < K; ++j) {
-            if (slots[j] >= 0 && lo[j] > best) {
-              best = lo[j];
-              arg_o = j;
-            }
+    std::vector<float> x(D * K), z(net.total * K), a(net.total * K);
+    for (int64_t bs_ = begin; bs_ < end; ++bs_) {
+      const int64_t b = bs_ / S;
+      const int64_t* slots = I + bs_ * K;
+      bool any = false;
+      for (int64_t j = 0; j < K; ++j) any = any || slots[j] >= 0;
+      if (!any) continue;  // out 0, arg -1
+      gather_inputs(P + b * N * D, N, D, Cn + bs_ * 3, slots, K, x.data());
+      const float* last = forward_slots(net, x.data(), K, z.data(), a.data());
+      float* out_row = O + bs_ * C;
+      int64_t* arg_row = A + bs_ * C;
+      for (int64_t o = 0; o < C; ++o) {
+        const float* lo = last + o * K;
+        float best = -std::numeric_limits<float>::infinity();
+        int64_t arg_o = -1;
+        for (int64_t j = 0; j < K; ++j) {
+          if (slots[j] >= 0 && lo[j] > best) {
+            best = lo[j];
+            arg_o = j;
           }
-          out_row[o] = best;
-          arg_row[o] = arg_o;
         }
+        out_row[o] = best;
+        arg_row[o] = arg_o;
       }
     }
   });
