@@ -18,7 +18,7 @@
 namespace lidarreg {
 namespace {
 
-
+#if defined(__GNUC__)  // GCC and clang vector extensions; other compilers take the plain loop
 typedef uint8_t u8x16 __attribute__((vector_size(16)));
 
 // Counts of the 2S + 1 = n shifts of every row si, for the set cells at_cell of one mask: per
@@ -47,6 +47,7 @@ void count_rows(const uint8_t* pb, const int64_t* at_cell, int64_t cells, int64_
     std::memcpy(ob + si * n, total, n * sizeof(int32_t));
   }
 }
+#endif
 
 // The same for any n, one shift at a time.
 void count_rows_any(const uint8_t* pb, const int64_t* at_cell, int64_t cells, int64_t n, int64_t Wp, int32_t* ob) {
@@ -89,6 +90,7 @@ at::Tensor shift_overlap_cpu(const at::Tensor& image, const at::Tensor& kernels,
       const int64_t cells = static_cast<int64_t>(at_cell.size());
       const uint8_t* pb = P + (by / Y) * Hp * Wp;
       int32_t* ob = O + by * n * n;
+#if defined(__GNUC__)
       switch (chunks) {
         case 1: count_rows<1>(pb, at_cell.data(), cells, n, Wp, ob); break;
         case 2: count_rows<2>(pb, at_cell.data(), cells, n, Wp, ob); break;
@@ -96,6 +98,9 @@ at::Tensor shift_overlap_cpu(const at::Tensor& image, const at::Tensor& kernels,
         case 4: count_rows<4>(pb, at_cell.data(), cells, n, Wp, ob); break;
         default: count_rows_any(pb, at_cell.data(), cells, n, Wp, ob);
       }
+#else
+      count_rows_any(pb, at_cell.data(), cells, n, Wp, ob);
+#endif
     }
   });
   return out;
