@@ -34,6 +34,7 @@ def resolve_backend(
     device: torch.device,
     available: Callable[[str], str | None],
     choices: Iterable[str] = BACKENDS,
+    unsupported: str | None = None,
 ) -> str:
     """Pick the backend an op runs on.
 
@@ -44,6 +45,9 @@ def resolve_backend(
         available: ``available(name)`` returns ``None`` if backend ``name`` can run,
             else a short reason why not. It may trigger a (cached) build.
         choices: the backend names this op accepts.
+        unsupported: why the op's compiled kernels cannot take these inputs (a dtype, a
+            gradient they do not compute), or ``None`` when they can: then ``None`` picks the
+            reference and a named kernel raises.
 
     Returns:
         The backend name to run.
@@ -51,6 +55,10 @@ def resolve_backend(
     choices = tuple(choices)
     if backend is not None and backend not in choices:
         raise ValueError(f"{op}: backend must be None or one of {choices}, got {backend!r}")
+    if unsupported is not None and backend != "reference":
+        if backend is None:
+            return "reference"
+        raise BackendUnavailableError(f"{op}: backend={backend!r} cannot take these inputs: {unsupported}")
     if backend is None:
         native = "cuda" if device.type == "cuda" else "cpu" if device.type == "cpu" else None
         if native is not None and native in choices and available(native) is None:

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import torch
 
 from . import _build, _library  # noqa: F401
-from ._backend import BackendUnavailableError, resolve_backend
+from ._backend import resolve_backend
 from ._validate import check_same_device, check_tensor
 from .reference import neighbour_mlp_max as _reference
 
@@ -114,16 +114,12 @@ def neighbour_mlp_max(
         lo, hi = int(idx.min()), int(idx.max())
         if lo < -1 or hi >= N:
             raise ValueError(f"idx values must be in [-1, {N}), got min {lo}, max {hi}")
-    if backend is not None and backend not in _CHOICES:
-        raise ValueError(f"neighbour_mlp_max: backend must be None or one of {_CHOICES}, got {backend!r}")
     needs_input_grad = torch.is_grad_enabled() and (points.requires_grad or centers.requires_grad)
-    kernel_fits = points.dtype == torch.float32 and not needs_input_grad
-    if backend == "cpu" and not kernel_fits:
-        raise BackendUnavailableError(
-            "neighbour_mlp_max: backend='cpu' needs float32 inputs whose points and centers need no gradient "
-            f"(got {points.dtype}, requires_grad={points.requires_grad or centers.requires_grad})")
-    chosen = "reference" if backend is None and not kernel_fits else \
-        resolve_backend("neighbour_mlp_max", backend, device, _kernel_available, _CHOICES)
+    unsupported = None
+    if points.dtype != torch.float32 or needs_input_grad:
+        unsupported = (f"the kernel needs float32 inputs whose points and centers need no gradient (got "
+                       f"{points.dtype}, requires_grad={points.requires_grad or centers.requires_grad})")
+    chosen = resolve_backend("neighbour_mlp_max", backend, device, _kernel_available, _CHOICES, unsupported)
     if chosen == "reference":
         return _reference.neighbour_mlp_max(points, centers, idx, weights, biases)
     params = [t for wb in zip(weights, biases) for t in wb]

@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 
 from . import _build, _library  # noqa: F401
-from ._backend import BackendUnavailableError, resolve_backend
+from ._backend import resolve_backend
 from ._validate import check_tensor
 from .reference import slot_max as _reference
 
@@ -69,13 +69,10 @@ def slot_max(x: torch.Tensor, *, backend: str | None = None) -> tuple[torch.Tens
                  dtypes=(torch.float32, torch.float64, torch.bfloat16, torch.float16))
     if x.shape[1] < 1:
         raise ValueError(f"x must have at least one slot (n, k >= 1, C), got shape {tuple(x.shape)}")
-    if backend is not None and backend not in _CHOICES:
-        raise ValueError(f"slot_max: backend must be None or one of {_CHOICES}, got {backend!r}")
-    if backend == "cpu" and x.dtype != torch.float32:
-        raise BackendUnavailableError(f"slot_max: backend='cpu' needs float32 input, got {x.dtype}")
-    if (backend is None and (x.dtype != torch.float32 or torch.compiler.is_compiling())) or backend == "reference":
-        return _reference.slot_max(x)
-    chosen = resolve_backend("slot_max", backend, x.device, _kernel_available, _CHOICES)
+    unsupported = None if x.dtype == torch.float32 else f"the kernel needs float32 input, got {x.dtype}"
+    if backend is None and torch.compiler.is_compiling():  # traced code: torch.max
+        backend = "reference"
+    chosen = resolve_backend("slot_max", backend, x.device, _kernel_available, _CHOICES, unsupported)
     if chosen == "reference":
         return _reference.slot_max(x)
     if torch.is_grad_enabled() and x.requires_grad:

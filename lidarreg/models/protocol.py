@@ -134,14 +134,15 @@ def register(model: nn.Module, source: Any, target: Any) -> Any:
     device = model_device(model)
     modules = list(model.modules())
     modes = [m.training for m in modules]
-    if any(modes):  # (switching a network of hundreds of modules costs milliseconds: only when needed)
+    switch = any(modes)  # (switching a network of hundreds of modules costs milliseconds: only when needed)
+    if switch:
         model.eval()
     try:
         with torch.no_grad():
             out = model([_as_points(source, device)], [_as_points(target, device)])
             T = out.transform[0]
     finally:
-        if any(modes):
+        if switch:
             for m, mode in zip(modules, modes):
                 m.training = mode
     if isinstance(source, np.ndarray):

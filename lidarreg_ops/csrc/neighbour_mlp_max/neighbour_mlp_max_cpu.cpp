@@ -92,20 +92,23 @@ Problem prepare(const at::Tensor& points, const at::Tensor& centers, const at::T
 // computed too and ignored by the max. Sums run over the inputs in order from the bias, as
 // a row-by-row evaluation would.
 
-// the inputs of the K slots of centre (b, s): x[d * K + j]
-inline void gather_inputs(const float* P, int64_t N, int64_t D, const float* c, const int64_t* slots, int64_t K,
-                          float* x) {
+// the input of one lane q of Kw, channel-major (x[d * Kw + q]): point pt (D channels) seen from
+// centre c (its xyz offset, then its features as they are)
+inline void put_input(const float* pt, const float* c, int64_t D, int64_t Kw, int64_t q, float* x) {
+  x[0 * Kw + q] = pt[0] - c[0];
+  x[1 * Kw + q] = pt[1] - c[1];
+  x[2 * Kw + q] = pt[2] - c[2];
+  for (int64_t d = 3; d < D; ++d) x[d * Kw + q] = pt[d];
+}
+
+// the inputs of the K slots of centre (b, s): x[d * K + j], 0 for an empty slot
+inline void gather_inputs(const float* P, int64_t D, const float* c, const int64_t* slots, int64_t K, float* x) {
   for (int64_t j = 0; j < K; ++j) {
-    const int64_t p = slots[j];
-    if (p < 0) {
+    if (slots[j] < 0) {
       for (int64_t d = 0; d < D; ++d) x[d * K + j] = 0.f;
-      continue;
+    } else {
+      put_input(P + slots[j] * D, c, D, K, j, x);
     }
-    const float* pt = P + p * D;
-    x[0 * K + j] = pt[0] - c[0];
-    x[1 * K + j] = pt[1] - c[1];
-    x[2 * K + j] = pt[2] - c[2];
-    for (int64_t d = 3; d < D; ++d) x[d * K + j] = pt[d];
   }
 }
 
@@ -158,7 +161,7 @@ std::tuple<at::Tensor, at::Tensor> neighbour_mlp_max_cpu(const at::Tensor& point
       bool any = false;
       for (int64_t j = 0; j < K; ++j) any = any || slots[j] >= 0;
       if (!any) continue;  // out 0, arg -1
-      gather_inputs(P + b * N * D, N, D, Cn + bs_ * 3, slots, K, x.data());
+      gather_inputs(P + b * N * D, D, Cn + bs_ * 3, slots, K, x.data());
       const float* last = forward_slots(net, x.data(), K, z.data(), a.data());
       float* out_row = O + bs_ * C;
       int64_t* arg_row = A + bs_ * C;
@@ -249,14 +252,9 @@ std::vector<at::Tensor> neighbour_mlp_max_backward_cpu(const at::Tensor& points,
       }
       const int64_t Kw = static_cast<int64_t>(lane_slot.size());
       if (Kw == 0) continue;
-      for (int64_t q = 0; q < Kw; ++q) {  // the inputs of every lane, channel-major: x[d * Kw + q]
+      for (int64_t q = 0; q < Kw; ++q) {
         const int64_t bs_ = lane_centre[q];
-        const float* pt = P + ((bs_ / S) * N + lane_point[q]) * D;
-        const float* c = Cn + bs_ * 3;
-        x[0 * Kw + q] = pt[0] - c[0];
-        x[1 * Kw + q] = pt[1] - c[1];
-        x[2 * Kw + q] = pt[2] - c[2];
-        for (int64_t d = 3; d < D; ++d) x[d * Kw + q] = pt[d];
+        put_input(P + ((bs_ / S) * N + lane_point[q]) * D, Cn + bs_ * 3, D, Kw, q, x.data());
       }
       forward_slots(net, x.data(), Kw, z.data(), a.data());
       // the gradient reaching each lane: the channels its slot won, through the last ReLU
