@@ -23,6 +23,7 @@ from torch import Tensor, nn
 from lidarreg.geometry import compose_qt, se3_from_qt, se3_to_qt
 from lidarreg.layers import (BEVPoseSearch, FeatureOT, PoseHead, ProcrustesPoseHead, PWCPoseRefiner, PyramidLevel, RangeImage,
                              RangeProjection, RegistrationLoss, log_sinkhorn, soft_correspondences)
+from lidarreg.layers.confidence import PoseConfidence
 from lidarreg.models import ModelSpec, RegistrationModel, RegistrationOutput, model_spec
 
 from .configs import RegFormerConfig
@@ -75,6 +76,7 @@ class RegFormer(RegistrationModel, nn.Module):
             (ch[0], ch[1], ch[2], me_channels), windows_target=c.refine_windows, k_target=c.refine_k_target,
             head_mlp=c.head_mlp, detach_pose=c.refine_detach_pose, backend=c.ops_backend,
         )
+        self.confidence = PoseConfidence(cell=c.bev_cell, extent=c.bev_extent, min_height=c.bev_min_height)
         self.criterion = RegistrationLoss(alpha=c.loss_alpha, k_t_init=c.loss_k_t, k_r_init=c.loss_k_r,
                                           sign_invariant=c.loss_sign_invariant)
 
@@ -174,8 +176,14 @@ class RegFormer(RegistrationModel, nn.Module):
         if return_attention:
             w = torch.softmax(logits.masked_fill(~mask3[..., None], float("-inf")), dim=1).nan_to_num(0.0)
             attention = w.mean(-1).reshape(B, h3, w3)
-        return RegistrationOutput(transform=transforms[self.config.output_level], poses=poses,
-                                  transforms=transforms, attention=attention)
+        transform = transforms[self.config.output_level]
+        confidence = accepted = None
+        if not (self.training or torch.compiler.is_compiling()):  # a score for the user (data-dependent: not traced)
+            confidence = self.confidence(_flat(src_xyz), src_mask.flatten(1), _flat(tgt_xyz), tgt_mask.flatten(1),
+                                         transform)
+            accepted = self.confidence.accept(confidence)
+        return RegistrationOutput(transform=transform, poses=poses, transforms=transforms, attention=attention,
+                                  confidence=confidence, accepted=accepted)
 
     # -------------------------------------------------------------- conveniences
     def loss(self, output: RegistrationOutput, T_gt: Tensor):

@@ -170,3 +170,55 @@ def test_kiss_icp_is_a_pairwise_method_or_a_clear_import_error(monkeypatch, near
     monkeypatch.setitem(sys.modules, "kiss_icp", None)
     with pytest.raises(ImportError, match="pip install kiss-icp"):
         make_baseline("kiss-icp")
+
+
+# ------------------------------------------------------------------------- the BEV search alone
+@pytest.fixture(scope="module")
+def hdl64_pair():
+    """A simulated HDL-64 pair 10 frames apart (seed 1000, the demo's drive)."""
+    from lidarreg.sim import Simulator
+
+    frames = Simulator("hdl64", seed=1000).sequence(11)
+    (src, Ps), (tgt, Pt) = frames[0], frames[10]
+    return src, tgt, np.linalg.inv(Pt) @ Ps
+
+
+def test_bev_search_is_the_bundled_networks_search_without_its_learned_layers(hdl64_pair):
+    import torch
+
+    import recipes
+    from lidarreg.evaluation.baselines import BEVSearchRegistration
+
+    src, tgt, gt = hdl64_pair
+    method = make_baseline("bev-search")
+    assert isinstance(method, BEVSearchRegistration) and method.name == "bev-search" and "bev-search" in BASELINES
+    assert baseline_name("bev_search") == "bev-search" and not method.uses_init
+    T = method(src, tgt)
+    assert T.shape == (4, 4) and T.dtype == np.float64
+    assert rte(T, gt) < 1.0 and rre(T, gt) < 1.0
+    # the settings are read from the weights: the same modules as the network's
+    net = recipes.load_pretrained()
+    assert repr(method.search) == repr(net.coarse_search) and method.search.full_circle
+    assert method.search.tilt == net.config.bev_tilt == "ground"
+    with torch.no_grad():
+        out = net([torch.from_numpy(src[:, :3])], [torch.from_numpy(tgt[:, :3])])
+    # level 3 of the network: the search's rotation (levelled by the ground; the yaw candidates start
+    # at the head's yaw instead of the identity's, so within a yaw step) and the search's translation
+    # plus the head's learned residual
+    T3 = out.transforms[3][0].double().numpy()
+    assert rre(T3, T) < 1.5 and rte(T3, T) < 0.5
+    e = method.estimate(src, tgt)
+    assert np.array_equal(e.transform, T) and e.accepted and 0.5 < e.confidence <= 1.0
+    # an init moves the source first and is composed after
+    init = np.eye(4)
+    init[:3, 3] = [2.0, -1.0, 0.0]
+    assert rte(method(src, tgt, init), gt) < 1.0
+
+
+def test_bev_search_rejects_weights_without_a_search():
+    from lidarreg.evaluation.baselines import BEVSearchRegistration
+
+    import recipes
+
+    with pytest.raises(ValueError, match="no BEV search"):
+        BEVSearchRegistration(model=recipes.create_model("regformer_pp_kitti"))

@@ -12,7 +12,8 @@ from typer.testing import CliRunner
 
 import recipes
 from lidarreg.cli import app
-from lidarreg.cli.demo import CLASSICAL, NETWORK, POLISHED, classical_methods, format_table, loss_lines, losses
+from lidarreg.cli.demo import (CLASSICAL, NETWORK, POLISHED, SEARCH, SEARCH_POLISHED, classical_methods, format_table,
+                               loss_lines, losses)
 
 MULTI, KISS, GICP = (label for label, _ in CLASSICAL)
 
@@ -32,7 +33,7 @@ def columns(line: str) -> list[str]:
 
 def row(rr: float, kind: str) -> dict:
     return {"rr": rr, "rte_mean_success": 0.5, "rre_mean_success": 1.0, "rte_mean_all": 2.0,
-            "rre_mean_all": 3.0, "ms_per_pair": 120.0, "kind": kind}
+            "rre_mean_all": 3.0, "accepted": 0.25, "ms_per_pair": 120.0, "kind": kind}
 
 
 def test_bundled_weights_are_shipped_with_a_card():
@@ -54,13 +55,18 @@ def test_demo_runs_and_writes_the_figures(tmp_path):
     assert res.exit_code == 0, res.output
     data = json.loads(res.output[res.output.index("{"):])
     assert data["pairs"] == 3 and data["threads"] >= 1
-    expected = [NETWORK, POLISHED, MULTI, KISS, GICP] if kiss_installed() else [NETWORK, POLISHED, MULTI, GICP]
-    assert list(data["methods"]) == expected
+    expected = [NETWORK, POLISHED, SEARCH, SEARCH_POLISHED, MULTI, KISS, GICP]
+    assert list(data["methods"]) == [m for m in expected if m != KISS or kiss_installed()]
     assert (KISS in data["skipped"]) is not kiss_installed()
     for name, r in data["methods"].items():
-        assert 0.0 <= r["rr"] <= 1.0 and r["ms_per_pair"] > 0
+        assert 0.0 <= r["rr"] <= 1.0 and r["ms_per_pair"] > 0 and 0.0 <= r["accepted"] <= 1.0
         assert r["kind"] == ("learned" if name in (NETWORK, POLISHED) else "classical")
     rows = data["methods"]
+    # the search alone is the network's coarse pose: on these pairs it registers them too
+    assert rows[SEARCH]["rr"] == 1.0 and rows[SEARCH_POLISHED]["rr"] == 1.0
+    assert rows[SEARCH_POLISHED]["ms_per_pair"] > rows[SEARCH]["ms_per_pair"]
+    # GICP from the identity fails every pair, and its confidence rejects every one of its poses
+    assert rows[GICP]["accepted"] == 0.0 and rows[MULTI]["accepted"] == 1.0
     # the polish adds GICP's time to the network's; multi-scale GICP recovers what GICP from the identity cannot
     assert rows[POLISHED]["ms_per_pair"] > rows[NETWORK]["ms_per_pair"]
     assert rows[MULTI]["rr"] >= rows[GICP]["rr"] and rows[MULTI]["rr"] == 1.0
@@ -79,14 +85,15 @@ def test_demo_text_table(tmp_path):
     lines = res.output.splitlines()
     start = next(i for i, line in enumerate(lines) if line.startswith("method"))
     assert columns(lines[start]) == ["method", "RR %", "RTE m (succ)", "RRE deg (succ)", "RTE m (all)",
-                                     "RRE deg (all)", "ms/pair"]
+                                     "RRE deg (all)", "accepted %", "ms/pair"]
     assert set(lines[start + 1]) == {"-"}
     end = lines.index("", start)
     body = [columns(line) for line in lines[start + 2:end]]
     names = [c[0] for c in body]
-    assert names == ([NETWORK, POLISHED, MULTI, KISS, GICP] if kiss_installed() else [NETWORK, POLISHED, MULTI, GICP])
+    expected = [NETWORK, POLISHED, SEARCH, SEARCH_POLISHED, MULTI, KISS, GICP]
+    assert names == [m for m in expected if m != KISS or kiss_installed()]
     for c in body:
-        assert len(c) == 7 and 0.0 <= float(c[1]) <= 100.0
+        assert len(c) == 8 and 0.0 <= float(c[1]) <= 100.0 and 0.0 <= float(c[6]) <= 100.0
     rr = {c[0]: float(c[1]) for c in body}
     assert rr[MULTI] == 100.0 and rr[GICP] == 0.0
     said = [line for line in lines if " loses to " in line]
@@ -118,9 +125,9 @@ def test_table_format():
     lines = format_table(rows)
     assert len(lines) == 5 and set(lines[1]) == {"-"} and len(lines[1]) == len(lines[0])
     assert [columns(x) for x in lines[2:]] == [
-        [NETWORK, "23.3", "0.500", "1.000", "2.000", "3.000", "120"],
-        [POLISHED, "100.0", "0.500", "1.000", "2.000", "3.000", "120"],
-        [MULTI, "0.0", "n/a", "n/a", "2.000", "3.000", "120"],
+        [NETWORK, "23.3", "0.500", "1.000", "2.000", "3.000", "25.0", "120"],
+        [POLISHED, "100.0", "0.500", "1.000", "2.000", "3.000", "25.0", "120"],
+        [MULTI, "0.0", "n/a", "n/a", "2.000", "3.000", "25.0", "120"],
     ]
 
 

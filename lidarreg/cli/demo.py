@@ -1,11 +1,12 @@
 """``lidarreg demo``: the main job on the embedded defaults.
 
 Simulates a short seeded drive and registers its 10-frame-apart pairs with the bundled
-RegFormer++ alone, with RegFormer++ polished by GICP (what ``--refine gicp`` does), and with
-the classical pipelines: coarse-to-fine GICP, KISS-ICP (pairwise) and GICP from the
-identity. Prints a side-by-side table, says so when the network alone loses to a classical
-pipeline, and writes the recall curves and an attention-weight image (the paper's Fig. 10)
-as PNG.
+RegFormer++ alone, with RegFormer++ polished by GICP (what ``--refine gicp`` does), with the
+network's BEV structure search alone (no learned weight) and polished by GICP, and with the
+classical pipelines: coarse-to-fine GICP, KISS-ICP (pairwise) and GICP from the identity.
+Prints a side-by-side table (with the share of pairs each method's confidence accepts), says
+so when the network loses to a classical pipeline or to its own search, and writes the recall
+curves and an attention-weight image (the paper's Fig. 10) as PNG.
 """
 
 from __future__ import annotations
@@ -26,6 +27,10 @@ if TYPE_CHECKING:
 #: the row of the network alone, and of its estimate polished by GICP
 NETWORK = "RegFormer++ (bundled)"
 POLISHED = f"{NETWORK} + GICP"
+#: the rows of the network's BEV search alone (no learned weight), and polished by GICP: what
+#: the network's learned layers add is the difference to its rows
+SEARCH = "BEV search (no network)"
+SEARCH_POLISHED = "BEV search + GICP"
 #: the classical rows: (label, name of :func:`lidarreg.evaluation.baselines.make_baseline`), strongest first
 CLASSICAL = (
     ("GICP multi-scale (small_gicp)", "gicp-multiscale"),
@@ -61,71 +66,98 @@ def classical_methods() -> tuple[dict[str, Any], dict[str, str]]:
     return methods, skipped
 
 
-def _score(estimates: Sequence[np.ndarray], gts: np.ndarray, seconds: Sequence[float],
+def _score(estimates: Sequence[Any], gts: np.ndarray, seconds: Sequence[float],
            kind: str) -> tuple[dict[str, Any], tuple[np.ndarray, np.ndarray]]:
-    """``(row, (rte (P,), rre (P,)))`` of P (4, 4) estimates against ``gts`` (P, 4, 4)."""
+    """``(row, (rte (P,), rre (P,)))`` of P :class:`~lidarreg.evaluation.baselines.Estimate` against
+    ``gts`` (P, 4, 4)."""
     import numpy as np
 
     from ..evaluation.metrics import registration_errors, summarize
 
-    rte, rre = registration_errors(np.stack(estimates), gts)
-    row = {**summarize(rte, rre).to_dict(), "ms_per_pair": 1e3 * float(np.median(seconds)), "kind": kind}
+    rte, rre = registration_errors(np.stack([e.transform for e in estimates]), gts)
+    row = {**summarize(rte, rre).to_dict(), "accepted": float(np.mean([e.accepted for e in estimates])),
+           "confidence_mean": float(np.mean([e.confidence for e in estimates])),
+           "ms_per_pair": 1e3 * float(np.median(seconds)), "kind": kind}
     return row, (rte, rre)
 
 
+def _with_polish(scans: Sequence[Any], pairs: Sequence[tuple[int, int]], method: Any, label: str,
+                 polished_label: str, progress: bool) -> tuple[dict[str, list], dict[str, list]]:
+    """Estimates and times of ``method`` and of its estimate polished by GICP (timed as method
+    plus polish), ``({label: [Estimate]}, {label: [s]})``."""
+    import numpy as np
+
+    from tqdm import tqdm
+
+    from ..evaluation.baselines import Refined, estimate, make_refiner, score_pose
+
+    polished = Refined(method, make_refiner("gicp"), name=polished_label)
+    polished(scans[0].points, scans[1].points)  # warm-up of both
+    est = {label: [], polished_label: []}
+    secs = {label: [], polished_label: []}
+    for i, j in tqdm(pairs, unit="pair", desc=polished_label, disable=not progress):
+        src, tgt = scans[i].points, scans[j].points
+        t0 = time.perf_counter()
+        e = estimate(method, src, tgt)
+        t1 = time.perf_counter()
+        T_polished = polished.refine(src, tgt, np.asarray(e.transform, dtype=np.float64))  # as Refined.__call__
+        t2 = time.perf_counter()
+        est[label].append(e)
+        est[polished_label].append(score_pose(src, tgt, T_polished))
+        secs[label].append(t1 - t0)
+        secs[polished_label].append(t2 - t0)
+    return est, secs
+
+
 def compare(scans: Sequence[Any], pairs: Sequence[tuple[int, int]], network: Any, classical: Mapping[str, Any],
-            *, progress: bool = False) -> tuple[dict[str, dict], dict[str, tuple[np.ndarray, np.ndarray]]]:
+            *, search: Any = None,
+            progress: bool = False) -> tuple[dict[str, dict], dict[str, tuple[np.ndarray, np.ndarray]]]:
     """Register every pair ``(i, j)`` (source ``scans[i]``, target ``scans[j]``) with every method.
 
     Rows: :data:`NETWORK` (``network`` from the identity), :data:`POLISHED` (its estimate
     polished by :func:`lidarreg.evaluation.baselines.make_refiner` ``("gicp")``, timed as network plus
-    polish), then ``classical`` in order (each from the identity). Each method is called once
-    untimed on the first two scans first (kernels, caches).
+    polish), :data:`SEARCH` and :data:`SEARCH_POLISHED` (``search``, the network's BEV search
+    alone, and polished; left out when ``search`` is None), then ``classical`` in order (each
+    from the identity). Each method is called once untimed on the first two scans first
+    (kernels, caches).
 
     Args:
         scans: simulated scans with ``points`` (N, 4) and world ``pose`` (4, 4).
         pairs: P (source, target) indices.
         network: a harness method (:class:`lidarreg.evaluation.harness.LearnedMethod`).
         classical: ``{label: method}``.
+        search: the search alone (:class:`lidarreg.evaluation.baselines.BEVSearchRegistration`), or None.
 
     Returns:
         ``({label: row}, {label: (rte (P,) m, rre (P,) degrees)})``; a row is the summary's
-        fields (``rr``, ``rte_mean_success``, ...), ``ms_per_pair`` (median) and ``kind``
-        (``"learned"`` or ``"classical"``).
+        fields (``rr``, ``rte_mean_success``, ...), ``accepted`` (the share of pairs whose
+        confidence accepts the pose), ``confidence_mean``, ``ms_per_pair`` (median) and
+        ``kind`` (``"learned"`` or ``"classical"``: the search has no learned weight).
     """
     import numpy as np
 
     from tqdm import tqdm
 
-    from ..evaluation.baselines import Refined, make_refiner
+    from ..evaluation.baselines import estimate
 
     gts = np.stack([np.linalg.inv(scans[j].pose) @ scans[i].pose for i, j in pairs])
-    polished = Refined(network, make_refiner("gicp"), name=POLISHED)
     rows, errors = {}, {}
+    runs = [(network, NETWORK, POLISHED, "learned")]
+    if search is not None:
+        runs.append((search, SEARCH, SEARCH_POLISHED, "classical"))
+    for method, label, polished_label, kind in runs:
+        est, secs = _with_polish(scans, pairs, method, label, polished_label, progress)
+        for name in (label, polished_label):
+            rows[name], errors[name] = _score(est[name], gts, secs[name], kind)
     first = (scans[0].points, scans[1].points)
-    polished(*first)  # warm-up of both
-    est = {NETWORK: [], POLISHED: []}
-    secs = {NETWORK: [], POLISHED: []}
-    for i, j in tqdm(pairs, unit="pair", desc=POLISHED, disable=not progress):
-        src, tgt = scans[i].points, scans[j].points
-        t0 = time.perf_counter()
-        T = np.asarray(polished.method(src, tgt), dtype=np.float64)  # the network
-        t1 = time.perf_counter()
-        T_polished = polished.refine(src, tgt, T)  # the same code as Refined.__call__, timed apart
-        t2 = time.perf_counter()
-        est[NETWORK].append(T)
-        est[POLISHED].append(T_polished)
-        secs[NETWORK].append(t1 - t0)
-        secs[POLISHED].append(t2 - t0)
-    for label in (NETWORK, POLISHED):
-        rows[label], errors[label] = _score(est[label], gts, secs[label], "learned")
     for label, method in classical.items():
         method(*first)
         estimates, times = [], []
         for i, j in tqdm(pairs, unit="pair", desc=label, disable=not progress):
             t0 = time.perf_counter()
-            estimates.append(np.asarray(method(scans[i].points, scans[j].points), dtype=np.float64))
-            times.append(time.perf_counter() - t0)
+            e = estimate(method, scans[i].points, scans[j].points)
+            times.append(time.perf_counter() - t0)  # (the confidence of a classical pose is timed with it)
+            estimates.append(e)
         rows[label], errors[label] = _score(estimates, gts, times, "classical")
     return rows, errors
 
@@ -159,18 +191,21 @@ def loss_lines(found: Sequence[Mapping[str, Any]]) -> list[str]:
 
 def format_table(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
     """The comparison: a header, a rule, one line per row; columns separated by two or more
-    spaces (method, RR %, RTE / RRE over successful pairs, over all pairs, ms per pair)."""
+    spaces (method, RR %, RTE / RRE over successful pairs, over all pairs, the share of pairs
+    the confidence accepts, ms per pair)."""
     w = max([24, *(len(k) + 1 for k in rows)])
     header = (f"{'method':{w}s} {'RR %':>7s} {'RTE m (succ)':>13s} {'RRE deg (succ)':>15s} {'RTE m (all)':>12s} "
-              f"{'RRE deg (all)':>14s} {'ms/pair':>8s}")
+              f"{'RRE deg (all)':>14s} {'accepted %':>11s} {'ms/pair':>8s}")
 
     def f(v, d=3):
         return "n/a" if v is None else f"{v:.{d}f}"
 
     lines = [header, "-" * len(header)]
     for name, r in rows.items():
+        acc = r.get("accepted")
         lines.append(f"{name:{w}s} {100 * r['rr']:7.1f} {f(r['rte_mean_success']):>13s} {f(r['rre_mean_success']):>15s} "
-                     f"{f(r['rte_mean_all']):>12s} {f(r['rre_mean_all']):>14s} {r['ms_per_pair']:8.0f}")
+                     f"{f(r['rte_mean_all']):>12s} {f(r['rre_mean_all']):>14s} "
+                     f"{'n/a' if acc is None else f'{100 * acc:.1f}':>11s} {r['ms_per_pair']:8.0f}")
     return lines
 
 
@@ -215,11 +250,13 @@ def demo(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show progress bars"),
 ) -> None:
     """Simulate a drive, register its pairs with the bundled RegFormer++ (alone and polished by
-    GICP) and with classical pipelines (multi-scale GICP, KISS-ICP, GICP), compare.
+    GICP), with its BEV search alone (no network; alone and polished) and with classical
+    pipelines (multi-scale GICP, KISS-ICP, GICP), compare.
 
-    Every method starts from the identity (the polish from the network's estimate). When a
-    learned row (the network alone, or polished) loses to a classical pipeline on RR, a line
-    after the table says so, naming the pipeline. Writes OUT/recall.png (recall vs threshold,
+    Every method starts from the identity (the polish from the method's estimate). The column
+    'accepted %' is the share of pairs whose pose the method's confidence accepts. When a
+    learned row (the network alone, or polished) loses on RR to a classical pipeline or to the
+    search alone, a line after the table says so, naming it. Writes OUT/recall.png (recall vs threshold,
     the paper's Fig. 6) and OUT/attention.png (the pose head's attention per pixel over the
     range image, Fig. 10). KISS-ICP's row needs the optional kiss-icp package; without it the
     row is left out with the reason.
@@ -230,6 +267,7 @@ def demo(
     from tqdm import tqdm
 
     from ..data.sim import Simulator
+    from ..evaluation.baselines import BEVSearchRegistration
     from ..evaluation.harness import LearnedMethod
     from ..evaluation.plots import plot_recall_curves
     from ..models import registry
@@ -245,7 +283,8 @@ def demo(
     scans = list(tqdm(sim.scans(frames), total=frames, unit="scan", desc="simulate hdl64", disable=not progress))
     pairs = [(i, i + gap) for i in range(frames - gap)]
     classical, skipped = classical_methods()
-    rows, errors = compare(scans, pairs, LearnedMethod(model, NETWORK), classical, progress=progress)
+    search = BEVSearchRegistration(model=model)
+    rows, errors = compare(scans, pairs, LearnedMethod(model, NETWORK), classical, search=search, progress=progress)
     lost = losses(rows)
     out.mkdir(parents=True, exist_ok=True)
     curve = plot_recall_curves(errors, out / "recall.png", title=f"simulated HDL-64 drive, seed {seed}, {gap}-frame pairs")

@@ -44,7 +44,8 @@ def odometry_command(
     sequence: Optional[str] = typer.Option(None, "--sequence", help="sequence number when SEQUENCE is the KITTI root"),
     method: Optional[str] = typer.Option(None, "--method",
                                          help="kiss-icp (KISS-ICP's own pipeline), gicp, icp, gicp-multiscale, "
-                                              "'pretrained', a model name or a checkpoint path (default: pretrained)"),
+                                              "bev-search (the bundled network's search alone), 'pretrained', a model "
+                                              "name or a checkpoint path (default: pretrained)"),
     model: Optional[str] = typer.Option(None, "--model", help=MODEL_HELP),
     checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=CHECKPOINT_HELP),
     imports: List[str] = import_option(),

@@ -14,8 +14,9 @@ import typer
 from ._app import UserError, app, echo_json, user_errors
 
 METHOD_HELP = (
-    "gicp, icp, gicp-multiscale or kiss-icp (classical), 'pretrained' (the bundled RegFormer++), the name of "
-    "pretrained weights or of a registered model, or a checkpoint path"
+    "gicp, icp, gicp-multiscale or kiss-icp (classical), bev-search (the bundled network's BEV search alone, "
+    "no learned weight), 'pretrained' (the bundled RegFormer++), the name of pretrained weights or of a "
+    "registered model, or a checkpoint path"
 )
 MODEL_HELP = "the name of pretrained weights or of a registered model (random weights: for smoke tests)"
 CHECKPOINT_HELP = "a checkpoint written by lidarreg.save_model (any registered model)"

@@ -20,6 +20,15 @@ feeds the constant-velocity prediction to those that do).
 * :class:`KissICPRegistration` ``("kiss-icp")``: KISS-ICP's point-to-map registration
   used pairwise (the target is the map); KISS-ICP is an optional dependency
   (``pip install kiss-icp`` or ``lidarreg[kiss]``), imported only when the method is built.
+* :class:`BEVSearchRegistration` ``("bev-search")``: the bird's-eye-view structure search of
+  the bundled network alone (:class:`lidarreg.BEVPoseSearch`, ground-levelled, the whole
+  circle, from the identity, no learned weight), with the network's projection and search
+  settings read from the bundled weights: what the network's coarse pose is without its
+  learned layers, the attribution baseline of every report.
+
+Every method also gives a **confidence** in [0, 1] of its pose and whether the pose is
+*accepted* (:func:`estimate` -> :class:`Estimate`): the structure the pose lays onto itself
+(:class:`lidarreg.layers.confidence.PoseConfidence`), the same measure for every method.
 
 :class:`Refined` polishes any method's estimate with another method started from it;
 :func:`make_refiner` ``("gicp")`` is the GICP polish of ``--refine gicp`` (stages (1 m, 3 m)
@@ -33,12 +42,14 @@ learned methods on the 10-frame and 10 m KITTI protocols.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
 __all__ = [
     "BASELINES",
+    "BEVSearchRegistration",
+    "Estimate",
     "MULTISCALE_STAGES",
     "REFINERS",
     "REFINE_STAGES",
@@ -48,8 +59,10 @@ __all__ = [
     "RegistrationMethod",
     "SmallGICP",
     "baseline_name",
+    "estimate",
     "make_baseline",
     "make_refiner",
+    "score_pose",
 ]
 
 
@@ -86,6 +99,50 @@ def check_init(init: Any) -> np.ndarray:
     if M.shape != (4, 4) or not np.all(np.isfinite(M)):
         raise ValueError(f"init: expected a finite (4, 4) transform, got shape {M.shape}")
     return M
+
+
+class Estimate(NamedTuple):
+    """A method's pose of one pair with its confidence: ``transform`` (4, 4) float64 source -> target,
+    ``confidence`` in [0, 1], ``accepted`` (``confidence`` at or above the threshold)."""
+
+    transform: np.ndarray
+    confidence: float
+    accepted: bool
+
+
+_CONFIDENCE: list[Any] = []
+
+
+def score_pose(source: Any, target: Any, transform: Any) -> Estimate:
+    """The :class:`Estimate` of a pose of ``source`` (N, 3+) onto ``target`` (M, 3+): its
+    confidence by :class:`lidarreg.layers.confidence.PoseConfidence` (default settings: those of
+    the BEV search) on every finite point of both scans."""
+    import torch
+
+    from ..layers.confidence import PoseConfidence
+
+    if not _CONFIDENCE:
+        _CONFIDENCE.append(PoseConfidence())
+    conf = _CONFIDENCE[0]
+    T = np.asarray(transform, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"transform: expected (4, 4), got {T.shape}")
+    clouds = []
+    for a in (source, target):
+        xyz = torch.from_numpy(np.ascontiguousarray(np.asarray(a)[:, :3], dtype=np.float32))[None]
+        clouds += [xyz, torch.isfinite(xyz).all(-1)]
+    c = conf(*clouds, torch.from_numpy(T).float()[None])
+    return Estimate(T, float(c[0]), bool(conf.accept(c)[0]))
+
+
+def estimate(method: Any, source: Any, target: Any, init: np.ndarray | None = None) -> Estimate:
+    """``method``'s :class:`Estimate` of a pair: its own ``method.estimate(source, target, init)``
+    where it has one (the learned networks report their own confidence), else its transform
+    scored by :func:`score_pose`."""
+    own = getattr(method, "estimate", None)
+    if callable(own):
+        return own(source, target, init)
+    return score_pose(source, target, np.asarray(method(source, target, init), dtype=np.float64))
 
 
 @dataclass
@@ -243,6 +300,10 @@ class Refined:
         """(N, 3+) source, (M, 3+) target, optional (4, 4) init -> (4, 4) float64 source -> target."""
         return self.refine(source, target, self.method(source, target, init))
 
+    def estimate(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None = None) -> Estimate:
+        """The polished pose scored by :func:`score_pose` (the confidence of the pose returned)."""
+        return score_pose(source, target, self(source, target, init))
+
 
 def _name(method: Any) -> str:
     return str(getattr(method, "name", None) or getattr(method, "__name__", None) or type(method).__name__)
@@ -338,11 +399,79 @@ class KissICPRegistration:
         return np.array(T, dtype=np.float64)
 
 
+class BEVSearchRegistration:
+    """The BEV structure search of the bundled network alone, as a method: no learned weight.
+
+    The source and the target are projected by the network's :class:`lidarreg.RangeProjection`
+    and registered by its :class:`lidarreg.BEVPoseSearch` from the identity rotation, exactly as
+    the network's coarse pose is searched (the network then adds its head's learned residual and,
+    below its output level, the refiner); both modules and their settings come from the
+    weights' own config (ground-levelled, the whole circle of yaws, for the bundled weights).
+    Where the network's output differs from this method's, its learned layers did it.
+
+    Args:
+        weights: registered weights whose search to use (None: the bundled ones).
+        model: or the network itself (a loaded RegFormer with ``coarse_search``), whose modules
+            are shared, not copied.
+
+    ``method(source (N, 3+), target (M, 3+), init=None) -> (4, 4)`` float64; an ``init`` moves
+    the source first and is composed after (the search itself ignores a start).
+    """
+
+    name = "bev-search"
+    uses_init = False
+
+    def __init__(self, weights: str | None = None, *, model: Any = None) -> None:
+        if model is None:
+            from ..models.registry import load_pretrained
+
+            model = load_pretrained(weights)
+        net = model
+        search = getattr(net, "coarse_search", None)
+        projection = getattr(net, "projection", None)
+        if search is None or projection is None:
+            raise ValueError(f"the weights {weights or 'bundled'} have no BEV search (coarse_pose='bev_search')")
+        self.projection, self.search = projection, search
+        self.confidence = getattr(net, "confidence", None)
+
+    def estimate(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None = None) -> Estimate:
+        """The searched pose and its confidence (on the projected scans, as the network's)."""
+        import torch
+
+        from ..geometry import quat_identity, se3_from_qt
+
+        src, tgt = xyz64("source", source).astype(np.float32), xyz64("target", target).astype(np.float32)
+        T0 = None if init is None else check_init(init)
+        if T0 is not None:
+            src = (src.astype(np.float64) @ T0[:3, :3].T + T0[:3, 3]).astype(np.float32)
+        with torch.inference_mode():
+            s_img = self.projection([torch.from_numpy(src)])
+            t_img = self.projection([torch.from_numpy(tgt)])
+            s_xyz, s_mask = s_img.xyz.flatten(1, 2), s_img.mask.flatten(1)
+            t_xyz, t_mask = t_img.xyz.flatten(1, 2), t_img.mask.flatten(1)
+            q, t, _ = self.search(s_xyz, s_mask, t_xyz, t_mask, quat_identity(1))
+            T = se3_from_qt(q, t)
+            if self.confidence is None:
+                out = score_pose(src, tgt, T[0].double().numpy())
+                conf, accepted = out.confidence, out.accepted
+            else:
+                c = self.confidence(s_xyz, s_mask, t_xyz, t_mask, T)
+                conf, accepted = float(c[0]), bool(self.confidence.accept(c)[0])
+        T = T[0].double().numpy()
+        if T0 is not None:
+            T = T @ T0
+        return Estimate(T, conf, accepted)
+
+    def __call__(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None = None) -> np.ndarray:
+        """(N, 3+) source, (M, 3+) target, optional (4, 4) init -> (4, 4) float64 source -> target."""
+        return self.estimate(source, target, init).transform
+
+
 #: the classical methods by name
-BASELINES = ("gicp", "icp", "gicp-multiscale", "kiss-icp")
+BASELINES = ("gicp", "icp", "gicp-multiscale", "kiss-icp", "bev-search")
 #: other spellings of the names of :data:`BASELINES`
 _ALIASES = {"kiss_icp": "kiss-icp", "kissicp": "kiss-icp", "gicp_multiscale": "gicp-multiscale",
-            "multiscale-gicp": "gicp-multiscale"}
+            "multiscale-gicp": "gicp-multiscale", "bev_search": "bev-search"}
 #: the refiners of :func:`make_refiner` (``--refine``)
 REFINERS = ("gicp",)
 
@@ -356,8 +485,8 @@ def baseline_name(name: Any) -> str | None:
 
 
 def make_baseline(name: str, **kwargs: Any) -> RegistrationMethod:
-    """A classical method by name: ``"gicp"``, ``"icp"``, ``"gicp-multiscale"`` or ``"kiss-icp"``
-    (keyword arguments go to its class)."""
+    """A classical method by name: ``"gicp"``, ``"icp"``, ``"gicp-multiscale"``, ``"kiss-icp"`` or
+    ``"bev-search"`` (keyword arguments go to its class)."""
     canonical = baseline_name(name)
     if canonical in ("gicp", "icp"):
         return SmallGICP(canonical, **kwargs)
@@ -365,6 +494,8 @@ def make_baseline(name: str, **kwargs: Any) -> RegistrationMethod:
         return MultiScaleGICP(**kwargs)
     if canonical == "kiss-icp":
         return KissICPRegistration(**kwargs)
+    if canonical == "bev-search":
+        return BEVSearchRegistration(**kwargs)
     raise ValueError(f"unknown baseline {name!r}; expected one of {', '.join(BASELINES)}")
 
 

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from .baselines import BASELINES, REFINERS, Refined, baseline_name, make_baseline, make_refiner
+from .baselines import BASELINES, REFINERS, Estimate, Refined, baseline_name, estimate, make_baseline, make_refiner, score_pose
 from .metrics import RegistrationSummary, per_sequence_summaries, registration_errors, summarize
 from ..data.pairs import Consecutive, FrameGap, MinDistance, Pair, PairProtocol, read_geotransformer_pkl, read_hregnet_list
 
@@ -80,7 +80,11 @@ class LearnedMethod:
         self.model = model
         self.name = name
 
-    def __call__(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None = None) -> np.ndarray:
+    def estimate(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None = None) -> Estimate:
+        """The model's pose and confidence (:class:`lidarreg.evaluation.baselines.Estimate`): the
+        confidence and acceptance the network reports (``output.confidence``), or for a network
+        without one (or a model with its own ``register``), its pose scored by
+        :func:`lidarreg.evaluation.baselines.score_pose`."""
         from .baselines import check_init
 
         src = np.asarray(source)
@@ -97,16 +101,28 @@ class LearnedMethod:
             src = (src.astype(np.float64) @ T0[:3, :3].T + T0[:3, 3]).astype(np.float32)
         import torch
 
-        own = getattr(self.model, "register", None)
-        with torch.inference_mode():
-            if callable(own):
-                T = own(src, tgt)
-            else:
-                from ..models.protocol import register
+        from ..models.protocol import RegistrationModel, register_output
 
-                T = register(self.model, src, tgt)
+        own = getattr(self.model, "register", None)
+        conf = accepted = None
+        with torch.inference_mode():
+            if callable(own) and not isinstance(self.model, RegistrationModel):
+                T = own(src, tgt)
+            else:  # the protocol's output, with the network's confidence where it reports one
+                out = register_output(self.model, src, tgt)
+                T = out.transform[0]
+                if out.confidence is not None:
+                    conf = float(out.confidence[0])
+                    accepted = bool(out.accepted[0]) if out.accepted is not None else None
         T = np.asarray(T.detach().cpu().numpy() if hasattr(T, "detach") else T, dtype=np.float64)
-        return T @ T0 if T0 is not None else T
+        if conf is None or accepted is None:
+            scored = score_pose(src, tgt, T)
+            conf, accepted = scored.confidence, scored.accepted
+        return Estimate(T @ T0 if T0 is not None else T, conf, accepted)
+
+    def __call__(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None = None) -> np.ndarray:
+        """(N, 3+) source, (M, 3+) target, optional (4, 4) init -> (4, 4) float64 source -> target."""
+        return self.estimate(source, target, init).transform
 
 
 def with_sensor(model: Any, sensor: str) -> Any:

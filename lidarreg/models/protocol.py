@@ -28,7 +28,8 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from torch import Tensor, nn
 
-__all__ = ["RegistrationModel", "RegistrationOutput", "loss_total", "model_device", "model_sensor", "register"]
+__all__ = ["RegistrationModel", "RegistrationOutput", "loss_total", "model_device", "model_sensor", "register",
+           "register_output"]
 
 
 @dataclass
@@ -44,12 +45,17 @@ class RegistrationOutput:
             ``[transform]``.
         attention: optional per-pixel attention of the network's pose head (RegFormer: the
             level-3 weights, the paper's Fig. 10), else None.
+        confidence: optional (B,) float in [0, 1], how far ``transform`` can be trusted
+            (RegFormer: :class:`lidarreg.layers.confidence.PoseConfidence`), else None.
+        accepted: optional (B,) bool, the confidence at or above the network's threshold.
     """
 
     transform: Tensor
     poses: list[tuple[Tensor, Tensor]] | None = None
     transforms: list[Tensor] | None = None
     attention: Tensor | None = None
+    confidence: Tensor | None = None
+    accepted: Tensor | None = None
 
     def __post_init__(self) -> None:
         if self.transforms is None:
@@ -115,11 +121,35 @@ def _as_points(x: Any, device: Any) -> Any:
     return torch.from_numpy(np.ascontiguousarray(a)).to(device)
 
 
+def register_output(model: nn.Module, source: Any, target: Any) -> RegistrationOutput:
+    """The :class:`RegistrationOutput` of one pair (a batch of one) with any protocol model.
+
+    The model runs in eval mode without gradients (the mode of every module is restored
+    after); numpy inputs become float32 tensors on the model's device.
+    """
+    import torch
+
+    device = model_device(model)
+    modules = list(model.modules())
+    modes = [m.training for m in modules]
+    switch = any(modes)  # (switching a network of hundreds of modules costs milliseconds: only when needed)
+    if switch:
+        model.eval()
+    try:
+        with torch.no_grad():
+            return model([_as_points(source, device)], [_as_points(target, device)])
+    finally:
+        if switch:
+            for m, mode in zip(modules, modes):
+                m.training = mode
+
+
 def register(model: nn.Module, source: Any, target: Any) -> Any:
     """Register one pair with any protocol model: the (4, 4) pose mapping ``source`` into ``target``'s frame.
 
     The model runs in eval mode without gradients (the mode of every module is restored
     after) on a batch of one pair; numpy inputs become float32 tensors on the model's device.
+    :func:`register_output` gives the whole output (the confidence of networks that report one).
 
     Args:
         model: a network following the protocol (see the module docstring).
@@ -131,20 +161,7 @@ def register(model: nn.Module, source: Any, target: Any) -> Any:
     import numpy as np
     import torch
 
-    device = model_device(model)
-    modules = list(model.modules())
-    modes = [m.training for m in modules]
-    switch = any(modes)  # (switching a network of hundreds of modules costs milliseconds: only when needed)
-    if switch:
-        model.eval()
-    try:
-        with torch.no_grad():
-            out = model([_as_points(source, device)], [_as_points(target, device)])
-            T = out.transform[0]
-    finally:
-        if switch:
-            for m, mode in zip(modules, modes):
-                m.training = mode
+    T = register_output(model, source, target).transform[0]
     if isinstance(source, np.ndarray):
         return T.double().cpu().numpy()
     return T.to(source.device) if isinstance(source, torch.Tensor) else T

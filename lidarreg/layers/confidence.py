@@ -1,0 +1,97 @@
+"""Confidence of a registration: how much of the upright structure the pose lays onto itself.
+
+A wrong pose leaves the walls, poles and trunks of the source beside those of the target; a
+right one lays them on top of each other. The confidence of a source -> target pose ``T``
+compares the bird's-eye-view structure maps (:func:`lidarreg.layers.bev_search.bev_structure_map`)
+of the target and of the source moved by ``T``, both in the target frame:
+
+    overlap = sum_cells S_T(u) * D(T)(u),     confidence = overlap / (min(|S_T|, |T|) + prior)
+
+where ``S_T`` is the moved source's map, ``D(T)`` the target's map dilated by ``tolerance``
+cells (a pose within a cell of the truth keeps its overlap), ``|.|`` the cells of structure of a map
+and ``prior`` a number of cells that keeps a scan with little structure (an open field, a
+quarter of a scan) from scoring high by chance. It is in [0, 1]: the fraction of the smaller
+map's structure that the pose explains. Normalising by the smaller map makes a cropped scan
+(half or a quarter of its field of view) score as high as a full one.
+
+It uses nothing of the method that gave ``T``: the same confidence scores the learned networks
+and the classical methods (docs/evaluation.md, "Confidence"), and ``confidence >= threshold``
+is whether the pose is *accepted*; :data:`DEFAULT_THRESHOLD` was chosen on the calibration
+drives of :mod:`lidarreg.evaluation.hard_set` (simulated, never the real test scans).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from .bev_search import bev_structure_map
+from .checks import check_mask, check_tensor
+
+__all__ = ["DEFAULT_PRIOR", "DEFAULT_THRESHOLD", "PoseConfidence"]
+
+#: cells of structure added to the normaliser (a map of few cells cannot score high)
+DEFAULT_PRIOR = 20.0
+#: ``confidence >= DEFAULT_THRESHOLD``: the pose is accepted (docs/evaluation.md)
+DEFAULT_THRESHOLD = 0.35
+
+
+class PoseConfidence(nn.Module):
+    """Confidence in [0, 1] of source -> target poses by the structure they lay onto each other.
+
+    Args:
+        cell, extent, min_height: of the structure maps (:func:`bev_structure_map`; the BEV
+            search's settings: 1 m cells over ``[-40, 40)`` m, 0.3 m of vertical span).
+        prior: cells of structure added to the normaliser (:data:`DEFAULT_PRIOR`).
+        tolerance: the target's map is dilated by this many cells (1: a 3 x 3 neighbourhood).
+        threshold: ``accept`` is ``confidence >= threshold`` (:data:`DEFAULT_THRESHOLD`).
+
+    ``forward(src_xyz (B, N, 3), src_mask (B, N), tgt_xyz (B, M, 3), tgt_mask (B, M),
+    transform (B, 4, 4))`` returns the (B,) float confidence; no gradient flows (a score of
+    the estimate, not a loss). ``accept(confidence (B,))`` returns the (B,) bool decision.
+    """
+
+    def __init__(self, cell: float = 1.0, extent: float = 40.0, min_height: float = 0.3,
+                 prior: float = DEFAULT_PRIOR, threshold: float = DEFAULT_THRESHOLD, tolerance: int = 1) -> None:
+        super().__init__()
+        if cell <= 0 or extent <= 0 or prior < 0 or not 0.0 <= threshold <= 1.0 or int(tolerance) < 0:
+            raise ValueError(f"PoseConfidence: cell and extent must be positive, prior and tolerance >= 0 and "
+                             f"threshold in [0, 1], got cell={cell}, extent={extent}, prior={prior}, "
+                             f"tolerance={tolerance}, threshold={threshold}")
+        self.tolerance = int(tolerance)
+        self.cell, self.extent, self.min_height = float(cell), float(extent), float(min_height)
+        self.prior, self.threshold = float(prior), float(threshold)
+
+    def extra_repr(self) -> str:
+        return (f"cell={self.cell}, extent={self.extent}, min_height={self.min_height}, prior={self.prior}, "
+                f"tolerance={self.tolerance}, threshold={self.threshold}")
+
+    @torch.no_grad()
+    def forward(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
+                transform: Tensor) -> Tensor:
+        """See the class docstring."""
+        check_tensor(src_xyz, "src_xyz", "(B, N, 3)", ndim=3, last=3, floating=True)
+        check_tensor(tgt_xyz, "tgt_xyz", "(B, M, 3)", ndim=3, last=3, floating=True)
+        check_mask(src_mask, "src_mask", src_xyz.shape[:2], dims="(B, N)")
+        check_mask(tgt_mask, "tgt_mask", tgt_xyz.shape[:2], dims="(B, M)")
+        B = src_xyz.shape[0]
+        if transform.shape != (B, 4, 4) or tgt_xyz.shape[0] != B:
+            raise ValueError(f"transform must be (B, 4, 4) with B = {B} and the clouds one batch, got transform "
+                             f"{tuple(transform.shape)}, source {tuple(src_xyz.shape)}, target {tuple(tgt_xyz.shape)}")
+        T = transform.detach().float()
+        finite = torch.isfinite(T).flatten(1).all(1)
+        T = torch.where(finite[:, None, None], T, torch.eye(4, device=T.device).expand_as(T))
+        moved = src_xyz.detach().float() @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
+        kw = dict(cell=self.cell, extent=self.extent, min_height=self.min_height)
+        smap = bev_structure_map(moved, src_mask, **kw)
+        tmap = bev_structure_map(tgt_xyz, tgt_mask, **kw)
+        k = 2 * self.tolerance + 1
+        near = torch.nn.functional.max_pool2d(tmap[:, None], k, stride=1, padding=self.tolerance)[:, 0]
+        overlap = (smap * near).flatten(1).sum(1)
+        smaller = torch.minimum(smap.flatten(1).sum(1), tmap.flatten(1).sum(1))
+        conf = (overlap / (smaller + self.prior).clamp_min(1e-6)).clamp(0.0, 1.0)
+        return torch.where(finite, conf, torch.zeros_like(conf))
+
+    def accept(self, confidence: Tensor) -> Tensor:
+        """(B,) bool: ``confidence >= threshold``."""
+        return confidence >= self.threshold
