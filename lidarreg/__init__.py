@@ -12,7 +12,10 @@ The package is layered ``lidarreg_ops`` ← ``lidarreg`` ← ``recipes`` (the pu
 networks):
 
 * :mod:`lidarreg.layers`: the network layers, one concept per module;
-  :mod:`lidarreg.backbones`: feature-pyramid backbones built from them;
+  :mod:`lidarreg.backbones`: feature-pyramid backbones built from them; backbones and
+  associations are registered by name like networks (:func:`register_backbone`,
+  :func:`create_backbone`, :func:`list_backbones`; :func:`register_association`, ...), and
+  :func:`lidarreg.testing.check_backbone` checks that a backbone keeps the interface;
 * :mod:`lidarreg.models`: the model protocol (:class:`RegistrationOutput`,
   :func:`register`), the registry (:func:`register_model`, :func:`create_model`) and
   checkpoints (:func:`save_model`, :func:`load_model`);
@@ -39,7 +42,8 @@ __version__ = "0.1.0"
 #: public name -> the module that defines it (loaded on first access, PEP 562)
 _EXPORTS: dict[str, str] = {
     # layers
-    **dict.fromkeys(("ASSOCIATIONS", "create_association"), "lidarreg.layers.association"),
+    **dict.fromkeys(("ASSOCIATIONS", "create_association", "list_associations", "register_association"),
+                    "lidarreg.layers.association"),
     **dict.fromkeys(("AllToAllGathering", "BATOutput", "BijectiveAssociation"), "lidarreg.layers.bat"),
     **dict.fromkeys(("BEVPoseSearch", "BEVSearchOutput", "bev_structure_map"), "lidarreg.layers.bev_search"),
     **dict.fromkeys(("GroundPlane", "ground_plane", "level_rotation"), "lidarreg.layers.ground"),
@@ -56,6 +60,8 @@ _EXPORTS: dict[str, str] = {
     **dict.fromkeys(("ProjectionStats", "RangeImage"), "lidarreg.layers.range_image"),
     **dict.fromkeys(("PWCPoseRefiner", "RefinerOutput", "SetUpConv"), "lidarreg.layers.refinement"),
     **dict.fromkeys(("PatchMerging", "PointSwinBlock", "PointSwinStage", "WindowAttention"), "lidarreg.layers.swin"),
+    # backbones
+    **dict.fromkeys(("create_backbone", "list_backbones", "register_backbone"), "lidarreg.backbones.registry"),
     # sensors
     **dict.fromkeys(("SENSOR_PRESETS", "Sensor", "get_sensor", "list_sensors"), "lidarreg.sensors"),
     # the model protocol, the registry, checkpoints
@@ -67,7 +73,7 @@ _EXPORTS: dict[str, str] = {
 #: subpackages and modules reachable as attributes (``lidarreg.geometry``), imported on first access
 _SUBMODULES = frozenset({
     "augment", "backbones", "cli", "data", "datasets", "evaluation", "geometry", "io", "layers", "metrics", "models",
-    "pairs", "sensors", "sim", "train",
+    "pairs", "sensors", "sim", "testing", "train",
 })
 
 __all__ = [
@@ -108,6 +114,7 @@ __all__ = [
     "__version__",
     "bev_structure_map",
     "create_association",
+    "create_backbone",
     "create_model",
     "downsample_mask",
     "geometry",
@@ -115,6 +122,8 @@ __all__ = [
     "ground_plane",
     "io",
     "level_rotation",
+    "list_associations",
+    "list_backbones",
     "list_models",
     "list_pretrained",
     "list_sensors",
@@ -123,6 +132,8 @@ __all__ = [
     "mask_from_xyz",
     "recover_rings",
     "register",
+    "register_association",
+    "register_backbone",
     "register_model",
     "reproject",
     "save_model",
@@ -150,7 +161,8 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:  # what static analysis (type checkers, the API reference) sees
     from . import geometry, io
-    from .layers.association import ASSOCIATIONS, create_association
+    from .backbones.registry import create_backbone, list_backbones, register_backbone
+    from .layers.association import ASSOCIATIONS, create_association, list_associations, register_association
     from .layers.bat import AllToAllGathering, BATOutput, BijectiveAssociation
     from .layers.bev_search import BEVPoseSearch, BEVSearchOutput, bev_structure_map
     from .layers.ground import GroundPlane, ground_plane, level_rotation

@@ -35,7 +35,13 @@ class RegFormerConfig:
     """Row mode of the projection: None (the sensor's preference), "elevation" or "ring"."""
     # --- feature extraction (Sec. 3.3-3.4, Table 1)
     backbone: str = "point_swin"
-    """Backbone by name: point_swin, range_cnn, pointnet2, point_transformer (Table 10)."""
+    """Backbone by name (``lidarreg.list_backbones()``): point_swin, range_cnn, pointnet2,
+    point_transformer (Table 10), or one registered with ``@lidarreg.register_backbone``."""
+    backbone_kwargs: dict[str, Any] = field(default_factory=dict, hash=False)
+    """Settings of the backbone, passed to its builder (checked against its signature). The
+    Point Swin backbone takes its paper settings from the fields below (``embed_*``, ``depths``,
+    ``heads``, ``coarse_grid``, ...); ``backbone_kwargs`` adds the others. Those fields, changed
+    for another backbone, are an error naming them."""
     embed_kernel: tuple[int, int] = (9, 15)
     embed_k: int = 32
     embed_max_dist: float = 0.75
@@ -53,7 +59,12 @@ class RegFormerConfig:
     image size."""
     # --- association (Sec. 3.5, Tables 1-2)
     association: str = "bat"
-    """Association by name: bat, pwclo_cost_volume, 3dflow_cost_volume (Table 11)."""
+    """Association by name (``lidarreg.list_associations()``): bat, pwclo_cost_volume,
+    3dflow_cost_volume (Table 11), or one registered with ``@lidarreg.register_association``."""
+    association_kwargs: dict[str, Any] = field(default_factory=dict, hash=False)
+    """Settings of the association, passed to its builder with ``dim`` (checked against its
+    signature); BAT takes its paper settings from the ``bat_*`` fields and those below, which,
+    changed for another association, are an error naming them."""
     bat_depth: int = 6
     bat_heads: int = 8
     use_cross_attention: bool = True
@@ -133,6 +144,11 @@ class RegFormerConfig:
             raise ValueError(f"bev_tilt must be 'ground' or 'given', got {self.bev_tilt!r}")
         if self.rows not in (None, "elevation", "ring"):
             raise ValueError(f"rows must be None, 'elevation' or 'ring', got {self.rows!r}")
+        for name in ("backbone_kwargs", "association_kwargs"):
+            object.__setattr__(self, name, _settings(name, getattr(self, name)))
+        from .parts import check_parts  # the part registries (imported here: they import torch)
+
+        check_parts(self)
 
     @property
     def sensor_model(self) -> Sensor:
@@ -187,6 +203,23 @@ class RegFormerConfig:
         return cls(**values)
 
 
+def _settings(name: str, value: dict[str, Any]) -> dict[str, Any]:
+    """A part's settings as a checkpoint stores them: string keys, JSON values (lists as tuples)."""
+    def plain(v: Any, where: str) -> Any:
+        if isinstance(v, (list, tuple)):
+            return tuple(plain(x, f"{where}[{i}]") for i, x in enumerate(v))
+        if isinstance(v, dict):
+            return {str(k): plain(x, f"{where}.{k}") for k, x in v.items()}
+        if v is None or isinstance(v, (bool, int, float, str)):
+            return v
+        raise TypeError(f"config key {where} must be a JSON value (a number, a string, a list or a mapping; a "
+                        f"checkpoint stores it), got {v!r}")
+
+    if any(not isinstance(k, str) for k in value):
+        raise TypeError(f"config key {name!r} must map setting names (strings) to values, got {value!r}")
+    return {k: plain(v, f"{name}.{k}") for k, v in value.items()}
+
+
 def _sensor_from_dict(data: dict[str, Any]) -> Sensor:
     try:
         return Sensor(**data)
@@ -234,6 +267,8 @@ def _matches(value: Any, hint: Any) -> bool:
         return any(_matches(value, a) for a in typing.get_args(hint))
     if hint is type(None):
         return value is None
+    if origin is dict:
+        return isinstance(value, dict)
     if origin is tuple:
         if not isinstance(value, tuple):
             return False

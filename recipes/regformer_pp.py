@@ -27,7 +27,7 @@ from lidarreg.layers.confidence import PoseConfidence
 from lidarreg.models import ModelSpec, RegistrationModel, RegistrationOutput, model_spec
 
 from .configs import RegFormerConfig
-from .parts import build_association, build_backbone
+from .parts import build_association, build_backbone, part_modules
 
 __all__ = ["RegFormer"]
 
@@ -193,7 +193,8 @@ class RegFormer(RegistrationModel, nn.Module):
 
     def checkpoint_spec(self) -> ModelSpec:
         """What a checkpoint stores: the recipe's name and the complete config as its keyword
-        arguments (so that the checkpoint does not depend on the recipe's defaults)."""
+        arguments (so that the checkpoint does not depend on the recipe's defaults), and the
+        modules that register a backbone or association of a user's own."""
         spec = model_spec(self)
         if spec is not None:
             name = spec.name
@@ -201,7 +202,7 @@ class RegFormer(RegistrationModel, nn.Module):
             from .checkpoint import recipe_of
 
             name = recipe_of(self.config)
-        return ModelSpec(name, self.config.to_dict())
+        return ModelSpec(name, self.config.to_dict(), imports=part_modules(self.config))
 
     def export(self, source, target):
         """``torch.export`` the network for inference on one image size.

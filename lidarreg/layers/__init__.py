@@ -32,7 +32,7 @@ module                    holds
 Every name below is also exported by :mod:`lidarreg` itself (``lidarreg.PoseHead``).
 """
 
-from .association import ASSOCIATIONS, create_association
+from .association import ASSOCIATIONS, create_association, list_associations, register_association
 from .bev_search import BEVPoseSearch, BEVSearchOutput, bev_structure_map
 from .bat import AllToAllGathering, BATOutput, BijectiveAssociation
 from .cost_volume import AttentiveCostVolume, FlowEmbedding3DFlow, PWCLOCostVolume
@@ -84,9 +84,11 @@ __all__ = [
     "downsample_mask",
     "ground_plane",
     "level_rotation",
+    "list_associations",
     "log_sinkhorn",
     "mask_from_xyz",
     "recover_rings",
+    "register_association",
     "reproject",
     "soft_correspondences",
     "weighted_procrustes",

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import sys
 import tempfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -55,12 +56,15 @@ class CheckpointInfo:
         kwargs: the builder's keyword arguments.
         module: the module that registered the model ("" if unknown).
         metadata: the whole header (strings), extra entries included.
+        imports: further modules to import before the model is rebuilt (those that register
+            the parts inside it, e.g. a user's backbone).
     """
 
     name: str
     kwargs: dict[str, Any]
     module: str
     metadata: dict[str, str]
+    imports: tuple[str, ...] = ()
 
 
 def register_checkpoint_format(format: str, reader: Callable[[Mapping[str, str]], tuple[str, dict[str, Any]]]) -> None:
@@ -100,8 +104,9 @@ def save_model(model: Any, path: str | os.PathLike[str], *, extra: Mapping[str, 
 
     The header holds the format tag, the model's name and keyword arguments (its
     ``model_spec``, from :func:`lidarreg.create_model`, or what its ``checkpoint_spec()``
-    method returns), the module that registers it and the lidarreg version; ``extra``
-    adds string entries (e.g. the training step).
+    method returns), the module that registers it, the modules its spec names in ``imports``
+    (e.g. the one that registers a user's backbone inside it) and the lidarreg version;
+    ``extra`` adds string entries (e.g. the training step).
 
     Raises:
         ValueError: a model that was not built by :func:`lidarreg.create_model`.
@@ -117,6 +122,8 @@ def save_model(model: Any, path: str | os.PathLike[str], *, extra: Mapping[str, 
     entry = registry.model_entry(spec.name)
     meta = {"format": CHECKPOINT_FORMAT, "model": spec.name, "kwargs": json.dumps(kwargs), "module": entry.module,
             "lidarreg_version": lidarreg.__version__, **{str(k): str(v) for k, v in (extra or {}).items()}}
+    if spec.imports:
+        meta["imports"] = json.dumps(list(spec.imports))
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -154,7 +161,11 @@ def _info(path: Path, meta: dict[str, str]) -> CheckpointInfo:
             kwargs = json.loads(meta.get("kwargs", "{}"))
         except ValueError as exc:
             raise CheckpointError(f"{path}: the keyword arguments in its header are not JSON: {exc}") from None
-        return CheckpointInfo(meta["model"], kwargs, meta.get("module", ""), meta)
+        try:
+            imports = tuple(str(m) for m in json.loads(meta.get("imports", "[]")))
+        except (TypeError, ValueError) as exc:
+            raise CheckpointError(f"{path}: the imports in its header are not a JSON list: {exc}") from None
+        return CheckpointInfo(meta["model"], kwargs, meta.get("module", ""), meta, imports)
     if fmt not in _FORMATS:
         registry.load_plugins()  # a package may read this format
     if fmt in _FORMATS:
@@ -178,7 +189,17 @@ def checkpoint_info(path: str | os.PathLike[str]) -> CheckpointInfo:
 
 
 def _resolve(info: CheckpointInfo, path: Path) -> None:
-    """Make sure the checkpoint's model is registered (entry points, then its recorded module)."""
+    """Make sure the checkpoint's model and its parts are registered (its recorded imports, entry
+    points, then its recorded module)."""
+    for module in info.imports:
+        if module.startswith("__") or module in sys.modules:
+            continue
+        try:
+            registry.import_models([module])
+        except ImportError as exc:
+            raise CheckpointError(f"{path} holds model {info.name!r}, whose parts are registered by module {module}, "
+                                  f"which cannot be imported here ({exc}); put it on the path or import it first"
+                                  ) from None
     if registry.is_model(info.name):
         return
     if info.module and not info.module.startswith("__"):

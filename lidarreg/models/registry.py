@@ -31,6 +31,11 @@ Where networks come from:
 
 Pretrained weights are registered by name too (:func:`register_pretrained`): a checkpoint
 file and, optionally, a JSON card that describes it.
+
+The parts inside a network are registered the same way (:class:`PartRegistry`): the
+backbones of :mod:`lidarreg.backbones` (``@lidarreg.register_backbone``, entry-point group
+``lidarreg.backbones``) and the associations of :mod:`lidarreg.layers.association`
+(``@lidarreg.register_association``, group ``lidarreg.associations``).
 """
 
 from __future__ import annotations
@@ -43,7 +48,7 @@ import json
 import os
 import sys
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,6 +57,8 @@ __all__ = [
     "ENTRY_POINT_GROUP",
     "ModelEntry",
     "ModelSpec",
+    "PartEntry",
+    "PartRegistry",
     "PretrainedEntry",
     "check_model_kwargs",
     "create_model",
@@ -112,6 +119,9 @@ class ModelSpec:
 
     name: str
     kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    imports: tuple[str, ...] = ()
+    """Modules to import before the model is rebuilt (e.g. those that register a user's backbone
+    inside it); a checkpoint records them beside the model's own module."""
 
 
 @dataclass(frozen=True)
@@ -226,8 +236,8 @@ def register_pretrained(name: str, path: str | os.PathLike[str], *, model: str |
 
 
 # ----------------------------------------------------------------------------------- plugins
-def _entry_points() -> list[Any]:
-    """The entry points of the group, from every installed distribution.
+def _entry_points(group: str = ENTRY_POINT_GROUP) -> list[Any]:
+    """The entry points of ``group``, from every installed distribution.
 
     Every distribution on the path is read (not only the first one of each name, as
     ``importlib.metadata.entry_points`` does), so that stale metadata left in a source folder
@@ -238,7 +248,7 @@ def _entry_points() -> list[Any]:
     seen, out = set(), []
     for dist in distributions():
         for ep in dist.entry_points:
-            if ep.group == ENTRY_POINT_GROUP and (ep.name, ep.value) not in seen:
+            if ep.group == group and (ep.name, ep.value) not in seen:
                 seen.add((ep.name, ep.value))
                 out.append(ep)
     return sorted(out, key=lambda e: e.name)
@@ -256,13 +266,18 @@ def load_plugins(*, force: bool = False) -> list[str]:
     if _PLUGINS["loaded"] and not force:
         return []
     _PLUGINS["loaded"] = True
+    return _load_group(ENTRY_POINT_GROUP)
+
+
+def _load_group(group: str) -> list[str]:
+    """Load every entry point of ``group``; one that fails is a warning naming it, not an error."""
     loaded = []
-    for ep in _entry_points():
+    for ep in _entry_points(group):
         try:
             ep.load()
         except Exception as exc:  # noqa: BLE001 - a plugin's bug must not break the registry
-            warnings.warn(f"the {ENTRY_POINT_GROUP} entry point {ep.name} ({ep.value}) failed to load: "
-                          f"{type(exc).__name__}: {exc}", stacklevel=2)
+            warnings.warn(f"the {group} entry point {ep.name} ({ep.value}) failed to load: "
+                          f"{type(exc).__name__}: {exc}", stacklevel=3)
             continue
         loaded.append(ep.name)
     return loaded
@@ -531,3 +546,170 @@ def _pretrained_file(name: str, pretrained: bool | str) -> Path:
         raise ValueError(f"pretrained={pretrained!r} is neither registered weights ({', '.join(list_pretrained())}) "
                          "nor a checkpoint file")
     raise TypeError(f"pretrained must be a bool, a name of list_pretrained() or a path, got {pretrained!r}")
+
+
+# ------------------------------------------------------------------------------------ parts
+@dataclass(frozen=True)
+class PartEntry:
+    """A registered part of a network (a backbone, an association).
+
+    Attributes:
+        name: the part's name.
+        builder: the class or function that builds it from keyword settings.
+        description: one line (the first line of the builder's docstring).
+    """
+
+    name: str
+    builder: Callable[..., Any]
+    description: str = ""
+
+    @property
+    def module(self) -> str:
+        """The module that defines the builder (a checkpoint records it, to import it when loading)."""
+        return getattr(self.builder, "__module__", "") or ""
+
+    def settings(self) -> list[str]:
+        """The keyword settings the builder takes (its named parameters)."""
+        try:
+            sig = inspect.signature(self.builder)
+        except (TypeError, ValueError):
+            return []
+        return [p.name for p in sig.parameters.values() if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)]
+
+    def takes(self, setting: str) -> bool:
+        """Whether the builder takes the keyword ``setting`` (a ``**kwargs`` builder takes every one)."""
+        try:
+            sig = inspect.signature(self.builder)
+        except (TypeError, ValueError):
+            return True
+        if any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
+            return True
+        return setting in self.settings()
+
+
+class PartRegistry(Mapping):
+    """A registry of one kind of part: name -> builder, like the model registry.
+
+    It is a read-only mapping of the registered names to their builders (classes or functions
+    that take keyword settings); iterating it loads the entry points of its group first, so
+    that a package adds parts without any change here::
+
+        [project.entry-points."lidarreg.backbones"]
+        my_backbones = "my_package.backbones"     # a module that registers backbones when imported
+
+    Args:
+        kind: what the parts are, for messages ("backbone").
+        group: the entry-point group of installed packages' parts.
+        fixed: settings that the network passes itself, never a user (an association's ``dim``):
+            not listed among the settings, not checked.
+    """
+
+    def __init__(self, kind: str, group: str, fixed: tuple[str, ...] = ()) -> None:
+        self.kind = kind
+        self.group = group
+        self.fixed = tuple(fixed)
+        self._entries: dict[str, PartEntry] = {}
+        self._plugins_loaded = False
+
+    # --------------------------------------------------------------------- registration
+    def register(self, fn: Callable[..., Any] | str | None = None, *, name: str | None = None) -> Any:
+        """Register a builder under its name (a decorator): ``@register`` or ``@register("name")``.
+
+        The builder is a class or a function whose keyword arguments are the part's settings;
+        the name is the function's or class's ``__name__`` unless given. A name registered
+        again by another builder is an error; the same builder again (its module imported
+        twice) replaces the entry.
+        """
+        if callable(fn):
+            return self._add(fn, name or fn.__name__)
+        if fn is not None:
+            if not isinstance(fn, str):
+                raise TypeError(f"register_{self.kind} takes a class, a function or a name, got {type(fn).__name__}")
+            if name is not None and name != fn:
+                raise ValueError(f"two names for one {self.kind}: {fn!r} and name={name!r}")
+            name = fn
+        return lambda builder: self._add(builder, name or builder.__name__)
+
+    def _add(self, fn: Callable[..., Any], name: str) -> Callable[..., Any]:
+        if not callable(fn):
+            raise TypeError(f"register_{self.kind} needs a class or a function, got {type(fn).__name__}")
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"a {self.kind} name must be a non-empty string, got {name!r}")
+        old = self._entries.get(name)
+        if old is not None and not _same_builder(old.builder, fn):
+            raise ValueError(f"{self.kind} {name!r} is registered twice: by {old.module}.{old.builder.__qualname__} "
+                             f"and by {fn.__module__}.{fn.__qualname__}")
+        doc = (inspect.getdoc(fn) or "").strip()
+        self._entries[name] = PartEntry(name, fn, doc.splitlines()[0] if doc else "")
+        return fn
+
+    # -------------------------------------------------------------------------- lookup
+    def load_plugins(self, *, force: bool = False) -> list[str]:
+        """Load the entry points of :attr:`group` (once; ``force``: again); returns their names."""
+        if self._plugins_loaded and not force:
+            return []
+        self._plugins_loaded = True
+        return _load_group(self.group)
+
+    def entry(self, name: str) -> PartEntry:
+        """The :class:`PartEntry` of ``name``.
+
+        Raises:
+            TypeError: a name that is not a string.
+            ValueError: an unknown name (the message lists the registered ones).
+        """
+        if not isinstance(name, str):
+            raise TypeError(f"a {self.kind} name must be a str, one of {', '.join(self.names())}; "
+                            f"got {type(name).__name__}")
+        if name not in self._entries:
+            self.load_plugins()
+        if name not in self._entries:
+            raise ValueError(f"unknown {self.kind} {name!r}; registered {self.kind}s: {', '.join(self.names())} "
+                             f"(one of your own: import the module that registers it, e.g. model.imports in a "
+                             f"training config or --import on the command line)")
+        return self._entries[name]
+
+    def names(self, pattern: str | Iterable[str] | None = None) -> list[str]:
+        """Registered names, sorted (shell-style wildcards as :func:`list_models`)."""
+        self.load_plugins()
+        return _match(self._entries, pattern)
+
+    def check(self, name: str, settings: Mapping[str, Any]) -> None:
+        """Check that part ``name`` takes every one of ``settings``, without building it.
+
+        Raises:
+            ValueError: an unknown name.
+            TypeError: a setting the builder does not take (the message names it, the part and
+                the settings it takes).
+        """
+        entry = self.entry(name)
+        unknown = [k for k in settings if k in self.fixed or not entry.takes(k)]
+        if unknown:
+            valid = [s for s in entry.settings() if s not in self.fixed]
+            fixed = [k for k in unknown if k in self.fixed]
+            note = f" ({', '.join(fixed)}: set by the network)" if fixed else ""
+            raise TypeError(f"{self.kind} {name!r} takes no setting {', '.join(map(repr, unknown))}{note}; "
+                            f"its settings: {', '.join(valid) or 'none'}")
+
+    def create(self, name: str, /, **settings: Any) -> Any:
+        """Build part ``name`` with keyword ``settings`` (checked against the builder's signature first)."""
+        self.check(name, {k: v for k, v in settings.items() if k not in self.fixed})
+        return self.entry(name).builder(**settings)
+
+    # --------------------------------------------------------------------- the mapping
+    def __getitem__(self, name: str) -> Callable[..., Any]:
+        if not isinstance(name, str):
+            raise KeyError(name)
+        try:
+            return self.entry(name).builder
+        except ValueError:
+            raise KeyError(name) from None
+
+    def __iter__(self):
+        return iter(self.names())
+
+    def __len__(self) -> int:
+        return len(self.names())
+
+    def __repr__(self) -> str:
+        return f"PartRegistry({self.kind!r}: {', '.join(self.names())})"

@@ -223,6 +223,11 @@ class OptimConfig:
     weight_decay: float = 0.0
     grad_clip_norm: Optional[float] = 10.0
     """Clip the global gradient norm to this (None: no clipping; the paper is silent)."""
+    train_only: tuple[str, ...] = ()
+    """Train only the parameters under these module names (e.g. ``[refiner]``: a stage that
+    trains the refiner over a fixed backbone); the others are frozen and their modules run in
+    eval mode, so the backward stops at the trained part's inputs. Empty: train everything.
+    A name that matches no parameter is an error."""
 
 
 @dataclass(frozen=True)
@@ -323,8 +328,9 @@ class LoggingConfig:
 class CheckpointConfig:
     """The run folder and its checkpoints (written atomically, rank 0 only)."""
 
-    dir: str = "runs/regformer_pp_kitti"
-    """The run folder: ``config.yaml``, ``metrics.jsonl``, ``tensorboard/``, ``checkpoints/``, the export."""
+    dir: Optional[str] = None
+    """The run folder: ``config.yaml``, ``metrics.jsonl``, ``tensorboard/``, ``checkpoints/``, the export.
+    None: ``runs/<model.name>`` (a :class:`TrainConfig` fills it in)."""
     every: int = 1000
     """Steps between checkpoints (one is also written when a run stops or finishes)."""
     keep: int = 3
@@ -348,6 +354,8 @@ class TrainConfig:
     validation: ValidationConfig = field(default_factory=ValidationConfig)
 
     def __post_init__(self) -> None:
+        if self.checkpoint.dir is None:  # the run folder of the model: runs/<model name>
+            object.__setattr__(self, "checkpoint", dataclasses.replace(self.checkpoint, dir=f"runs/{self.model.name}"))
         _validate(self)
 
     # --------------------------------------------------------------------- conversion
@@ -365,8 +373,17 @@ class TrainConfig:
         return _build(cls, data, "")
 
     def override(self, **sections: Any) -> "TrainConfig":
-        """A copy with (partial, nested) sections changed, e.g. ``override(optim={"lr": 5e-4})``."""
-        return TrainConfig.from_dict(_merge(self.to_dict(), sections, ""))
+        """A copy with (partial, nested) sections changed, e.g. ``override(optim={"lr": 5e-4})``.
+
+        A new ``model.name`` moves a run folder that was the old model's default
+        (``runs/<model name>``) to the new one's, unless ``checkpoint.dir`` is given too.
+        """
+        data = _merge(self.to_dict(), sections, "")
+        new_name = data.get("model", {}).get("name") if isinstance(data.get("model"), dict) else None
+        dir_given = isinstance(sections.get("checkpoint"), dict) and "dir" in sections["checkpoint"]
+        if new_name != self.model.name and not dir_given and self.checkpoint.dir == f"runs/{self.model.name}":
+            data["checkpoint"] = {**data["checkpoint"], "dir": None}
+        return TrainConfig.from_dict(data)
 
 
 # -------------------------------------------------------------------------- functions
@@ -379,8 +396,8 @@ def default_config(model: str = "regformer_pp_kitti", imports: tuple[str, ...] =
     if not is_model(model):
         raise ConfigError(f"unknown model {model!r}; registered models: {', '.join(list_models())}")
     yaw = 30.0 if "nuscenes" in model else 45.0
-    return TrainConfig(model=ModelConfig(name=model, imports=tuple(imports)), data=DataConfig(augment=AugmentConfig(max_yaw_deg=yaw)),
-                       checkpoint=CheckpointConfig(dir=f"runs/{model}"))
+    return TrainConfig(model=ModelConfig(name=model, imports=tuple(imports)),
+                       data=DataConfig(augment=AugmentConfig(max_yaw_deg=yaw)))
 
 
 def load_config(path: str | os.PathLike) -> TrainConfig:
@@ -441,6 +458,10 @@ def apply_overrides(config: TrainConfig, assignments: list[str]) -> TrainConfig:
                 raise ConfigError(f"--set {key}: {where} has no section {part!r}; sections: {valid}")
             node = node[part]
         node[parts[-1]] = value  # unknown leaf keys are reported by from_dict
+    keys = {text.partition("=")[0].strip() for text in assignments}
+    if (isinstance(data.get("model"), dict) and data["model"].get("name") != config.model.name
+            and "checkpoint.dir" not in keys and config.checkpoint.dir == f"runs/{config.model.name}"):
+        data["checkpoint"]["dir"] = None  # the new model's run folder
     return TrainConfig.from_dict(data)
 
 
