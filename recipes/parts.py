@@ -27,7 +27,7 @@ if TYPE_CHECKING:
 
     from .configs import RegFormerConfig
 
-__all__ = ["BAT_FIELDS", "POINT_SWIN_FIELDS", "association_settings", "backbone_settings", "build_association",
+__all__ = ["BAT_FIELDS", "POINT_SWIN_FIELDS", "association_channels", "association_settings", "backbone_settings", "build_association",
            "build_backbone", "check_parts", "part_modules"]
 
 #: fields of RegFormerConfig that are settings of the ``point_swin`` backbone alone
@@ -151,3 +151,14 @@ def part_modules(cfg: RegFormerConfig) -> tuple[str, ...]:
         if module and module.split(".")[0] not in ("lidarreg", "recipes") and module not in out:
             out.append(module)
     return tuple(out)
+
+
+def association_channels(association: nn.Module, dim: int) -> int:
+    """The width of the motion embedding FE an association returns: its ``out_channels`` or
+    ``out_dim``, else its gathering's (BAT's :class:`~lidarreg.AllToAllGathering`), else ``dim``."""
+    for part in (association, getattr(association, "gather", None)):
+        for attr in ("out_channels", "out_dim"):
+            value = getattr(part, attr, None)
+            if isinstance(value, int) and not isinstance(value, bool):
+                return value
+    return dim

@@ -27,7 +27,7 @@ from lidarreg.layers.confidence import PoseConfidence
 from lidarreg.models import ModelSpec, RegistrationModel, RegistrationOutput, model_spec
 
 from .configs import RegFormerConfig
-from .parts import build_association, build_backbone, part_modules
+from .parts import association_channels, build_association, build_backbone, part_modules
 
 __all__ = ["RegFormer"]
 
@@ -55,7 +55,7 @@ class RegFormer(RegistrationModel, nn.Module):
         self.backbone = build_backbone(c)
         ch = self.backbone.channels
         self.association = build_association(c, ch[3])
-        fe_channels = getattr(self.association, "out_channels", ch[3])
+        fe_channels = association_channels(self.association, ch[3])
         self.feature_ot = (
             FeatureOT(ch[3], fe_channels, eps=c.ot_eps, iters=c.ot_iters, use_sf=c.ot_sf, use_fe_trans=c.ot_fe_trans)
             if c.feature_ot else None
