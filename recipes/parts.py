@@ -148,7 +148,8 @@ def part_modules(cfg: RegFormerConfig) -> tuple[str, ...]:
     out = []
     for registry, name in ((BACKBONES, cfg.backbone), (ASSOCIATIONS, cfg.association)):
         module = registry.entry(name).module
-        if module and module.split(".")[0] not in ("lidarreg", "recipes") and module not in out:
+        if (module and not module.startswith("__") and module.split(".")[0] not in ("lidarreg", "recipes")
+                and module not in out):
             out.append(module)
     return tuple(out)
 

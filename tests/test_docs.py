@@ -3,7 +3,9 @@
 * Every ```python block of README.md and of every page under docs/ is executed from the
   project root; the blocks of one page run in order in one namespace, so later blocks use
   the names of earlier ones. Blocks that are not meant to run use another fence
-  (```text, ```bash, ```console).
+  (```text, ```bash, ```console). A block with a ``title="NAME"`` is a file the reader
+  saves, not a snippet: docs/tutorial.md and the README's "Your own network", whose blocks
+  (shell commands and files included) run in a scratch folder, are run by tests/test_tutorial.py.
 * ``mkdocs build --strict`` (mkdocs.yml: material theme, mkdocstrings API reference) passes.
 * Every public module of ``lidarreg``, ``lidarreg_ops`` and ``recipes`` (found by walking the
   packages) has an API page, and the API reference covers every name in the ``__all__`` of
@@ -33,15 +35,22 @@ _FENCE = re.compile(
     r"^(?P<indent>[ \t]*)```python(?:[ \t][^\n]*)?\n(?P<body>.*?)^(?P=indent)```[ \t]*$",
     flags=re.S | re.M,
 )
+# the opening fence of a block that is a file (its title names it)
+_TITLED = re.compile(r'[ \t]*```python[^\n]*\btitle="')
+# pages whose blocks tests/test_tutorial.py runs in a scratch folder (shell commands included)
+RUN_ELSEWHERE = ("tutorial.md",)
 # fences that look like python but would not be executed
 _ALMOST_PYTHON = re.compile(r"^[ \t]*```[ \t]*(py|py3|python3|Python|PYTHON|\{\.?python[^}]*\})[ \t]*$", flags=re.M)
 
 
 def python_blocks_with_lines(path: Path) -> list[tuple[int, str]]:
-    """``(line of the opening fence, dedented code)`` of every ```python block of ``path``."""
+    """``(line of the opening fence, dedented code)`` of every ```python block of ``path``
+    (a block titled as a file, ```python title="my_nets.py"``, is a file, not a snippet)."""
     text = path.read_text()
     blocks = []
     for match in _FENCE.finditer(text):
+        if _TITLED.match(match.group(0)):
+            continue
         line = text.count("\n", 0, match.start()) + 1
         blocks.append((line, textwrap.dedent(match["body"])))
     return blocks
@@ -69,7 +78,7 @@ def _page_param(path: Path):
     return pytest.param(path, marks=marks, id=path.relative_to(DOCS).as_posix())
 
 
-PAGES_WITH_CODE = [_page_param(p) for p in doc_pages() if python_blocks(p)]
+PAGES_WITH_CODE = [_page_param(p) for p in doc_pages() if python_blocks(p) and p.name not in RUN_ELSEWHERE]
 
 
 # ------------------------------------------------------------------------------- README.md
@@ -110,7 +119,8 @@ def test_block_extraction(tmp_path):
     path = tmp_path / "sample.md"
     path.write_text(
         "a\n```python\nx = 1\n```\n\n1. item\n\n    ```python\n    y = x + 1\n    ```\n"
-        "```text\nnot run\n```\n```bash\nls\n```\n```python title=\"t.py\"\nz = y * 10\n```\n"
+        "```text\nnot run\n```\n```bash\nls\n```\n```python linenums=\"1\"\nz = y * 10\n```\n"
+        "```python title=\"a_file.py\"\nraise KeyError('a file, not run')\n```\n"
     )
     assert python_blocks_with_lines(path) == [(2, "x = 1\n"), (8, "y = x + 1\n"), (17, "z = y * 10\n")]
     namespace: dict = {}
