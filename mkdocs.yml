@@ -89,6 +89,7 @@ nav:
       - lidarreg.layers: api/layers.md
       - lidarreg.models: api/models.md
       - lidarreg.backbones: api/backbones.md
+      - lidarreg.testing: api/testing.md
       - lidarreg.geometry: api/geometry.md
       - lidarreg.runtime: api/runtime.md
       - lidarreg.data: api/data.md

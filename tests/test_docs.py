@@ -254,3 +254,20 @@ def test_api_reference_covers_all_exports(built_site: Path):
         "not in the API reference (give it a docstring, or a '#:' comment above a constant, "
         "and render it on its module's page): " + ", ".join(missing)
     )
+
+
+# ------------------------------------------------------------------------- generated tables
+def test_the_recipes_table_lists_every_registered_recipe():
+    """docs/recipes.md's table is what docs/make_recipes_table.py writes from the registry now."""
+    import importlib.util
+
+    import recipes
+
+    spec = importlib.util.spec_from_file_location("make_recipes_table", DOCS / "make_recipes_table.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    table = script.recipes_table()
+    page = (DOCS / "recipes.md").read_text()
+    assert script.with_table(page, table) == page, "docs/recipes.md is not current: run python docs/make_recipes_table.py"
+    listed = re.findall(r"^\| `(\w+)` \|", table, flags=re.M)
+    assert listed == [n for n in recipes.list_models() if n.startswith("regformer")] and len(listed) >= 25

@@ -5,7 +5,8 @@
   :func:`register`, which registers one pair with any such network;
 * :mod:`~lidarreg.models.registry`: networks by name (:func:`register_model`,
   :func:`create_model`, :func:`list_models`), pretrained weights by name, the
-  ``lidarreg.models`` entry points of installed packages;
+  ``lidarreg.models`` entry points of installed packages, and :class:`PartRegistry`, the
+  registry of a network's parts (backbones, associations);
 * :mod:`~lidarreg.models.checkpoint`: :func:`save_model` / :func:`load_model` for any
   registered network.
 
@@ -26,6 +27,8 @@ from .registry import (
     ENTRY_POINT_GROUP,
     ModelEntry,
     ModelSpec,
+    PartEntry,
+    PartRegistry,
     PretrainedEntry,
     check_model_kwargs,
     create_model,
@@ -53,6 +56,8 @@ __all__ = [
     "ENTRY_POINT_GROUP",
     "ModelEntry",
     "ModelSpec",
+    "PartEntry",
+    "PartRegistry",
     "PretrainedEntry",
     "RegistrationModel",
     "RegistrationOutput",
