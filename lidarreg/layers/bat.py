@@ -450,6 +450,20 @@ class BijectiveAssociation(nn.Module):
         tgt_xyz: Tensor,
         tgt_mask: Tensor | None,
     ) -> BATOutput:
+        """Associate the coarsest levels of the two frames into the motion embedding ``FE``.
+
+        Args:
+            src_feat: ``(B, h, w, C)`` source features, ``C = dim``.
+            src_xyz: ``(B, h, w, 3)`` source token coordinates.
+            src_mask: ``(B, h, w)`` bool, True at valid source tokens (None: all valid).
+            tgt_feat: ``(B, h, w, C)`` target features (the source's ``h x w``).
+            tgt_xyz: ``(B, h, w, 3)`` target token coordinates.
+            tgt_mask: ``(B, h, w)`` bool (None: all valid).
+
+        Returns:
+            :class:`BATOutput`: ``fe`` ``(B, h * w, D)`` (zero at invalid sources), the
+            conditioned features ``src`` / ``tgt`` ``(B, h, w, C)``, the masks and coordinates.
+        """
         check_image(src_feat, "src_feat", self.dim)
         check_image(tgt_feat, "tgt_feat", self.dim)
         if tgt_feat.shape != src_feat.shape:

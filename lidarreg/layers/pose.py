@@ -111,6 +111,20 @@ class PoseHead(nn.Module):
     def forward(
         self, me: Tensor, feat: Tensor | None, mask: Tensor, *, return_logits: bool = False
     ) -> tuple[Tensor, Tensor] | tuple[Tensor, Tensor, Tensor]:
+        """Pool the motion embeddings with learned attention and regress the pose (Eq. 13-15).
+
+        Args:
+            me: ``(B, N, C_me)`` or ``(B, h, w, C_me)`` motion embeddings ``ME``.
+            feat: ``(B, N, C_f)`` / ``(B, h, w, C_f)`` features for the logits, or None when
+                ``feat_channels == 0``.
+            mask: ``(B, N)`` / ``(B, h, w)`` bool, True at valid points.
+            return_logits: also return the attention logits.
+
+        Returns:
+            ``q`` ``(B, 4)`` unit quaternion (w, x, y, z) and ``t`` ``(B, 3)``; with
+            ``return_logits`` also the logits ``(B, N, C_me)`` (or ``(B, h, w, C_me)``), 0 at
+            invalid points. A batch element without a valid point gets the identity.
+        """
         if not isinstance(me, Tensor):
             raise TypeError(f"me must be a torch.Tensor of shape (B, N, {self.me_channels}), got {type(me).__name__}")
         if me.dim() not in (3, 4) or me.shape[-1] != self.me_channels:

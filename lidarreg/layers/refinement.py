@@ -449,6 +449,23 @@ class PWCPoseRefiner(nn.Module):
         coarse_logits: Tensor | None = None,
         stop_level: int = 0,
     ) -> RefinerOutput:
+        """Refine the initial pose level by level, from level 2 to ``stop_level`` (Eq. 16-17).
+
+        Args:
+            source: :class:`PyramidLevel` of levels 0, 1, 2 of the source, finest first
+                (xyz ``(B, h_l, w_l, 3)``, feat ``(B, h_l, w_l, C_l)``, mask; a fourth is ignored).
+            target: the same levels of the target (with ``row_elevation`` where known).
+            coarse: level 3 of the source with ``feat = ME_3`` ``(B, h3, w3, C3)``.
+            q3: ``(B, 4)`` initial rotation, unit quaternion (w, x, y, z), source -> target.
+            t3: ``(B, 3)`` initial translation.
+            coarse_logits: ``(B, h3, w3, C3)`` attention logits of the initial pose head, or
+                None (zero logits).
+            stop_level: the finest level computed (0: all).
+
+        Returns:
+            :class:`RefinerOutput`: ``poses`` ``[(q_l, t_l)]`` and ``embeddings`` ``[ME_l]``,
+            finest first.
+        """
         self._check_inputs(source, target, coarse, q3, t3, coarse_logits)
         if stop_level not in (0, 1, 2, 3):
             raise ValueError(f"stop_level must be 0, 1, 2 or 3, got {stop_level!r}")

@@ -285,6 +285,20 @@ class PointSwinBlock(nn.Module):
         context: Tensor | None = None,
         context_mask: Tensor | None = None,
     ) -> Tensor:
+        """Window attention (self, or cross to ``context``) and the MLP, both residual.
+
+        Args:
+            x: ``(B, H, W, C)`` features, ``C = dim``.
+            mask: ``(B, H, W)`` bool, True at valid pixels (None: all valid); with
+                ``use_mask`` invalid pixels are zeroed on input and output and never attended to.
+            context: ``(B, H, W, C)`` features of the other frame for cross attention
+                (keys and values), or None (self attention).
+            context_mask: ``(B, H, W)`` bool mask of ``context`` (required with it when
+                ``use_mask``).
+
+        Returns:
+            ``(B, H, W, C)``.
+        """
         check_image(x, "x", self.dim)
         B, H, W, C = x.shape
         given_mask = mask is not None
