@@ -99,6 +99,14 @@ class RegFormerConfig:
     bev_tilt: str = "ground"
     """Roll, pitch and height of the search's pose: ``ground`` (from the two scans' ground planes)
     or ``given`` (the head's roll and pitch, zero height)."""
+    bev_far_shift: float = 40.0
+    """A second, far search up to this many metres (x, y) for the pairs whose first search
+    (``bev_max_shift``) is unsure (0: none; ``BEVPoseSearch(far_shift=...)``)."""
+    bev_far_cell: float = 2.0
+    bev_far_extent: float = 60.0
+    bev_retry_below: float = 0.5
+    """The far search runs where the first search's overlap per structure cell of the smaller map is below this."""
+    bev_far_candidates: int = 6
     head_mlp: tuple[int, ...] = (128, 64)
     refine_windows: tuple[tuple[int, int], ...] = ((11, 41), (7, 25), (5, 15))
     refine_k_target: tuple[int, ...] = (10, 6, 6)

@@ -208,7 +208,7 @@ def test_bev_search_is_the_bundled_networks_search_without_its_learned_layers(hd
     T3 = out.transforms[3][0].double().numpy()
     assert rre(T3, T) < 1.5 and rte(T3, T) < 0.5
     e = method.estimate(src, tgt)
-    assert np.array_equal(e.transform, T) and e.accepted and 0.5 < e.confidence <= 1.0
+    assert np.array_equal(e.transform, T) and e.accepted and 0.45 < e.confidence <= 1.0
     # an init moves the source first and is composed after
     init = np.eye(4)
     init[:3, 3] = [2.0, -1.0, 0.0]

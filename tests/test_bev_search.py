@@ -255,3 +255,21 @@ def test_refiner_start_noise_is_training_only_and_keeps_the_coarse_pose():
     with pytest.raises(ValueError, match="refine_start_noise"):
         recipes.RegFormerConfig(refine_start_noise=(-1.0, 0.0))
 
+
+
+@pytest.mark.parametrize("t", [(28.0, 6.0), (-22.0, -25.0)])
+def test_the_far_search_finds_what_the_first_cannot(t):
+    src, tgt, T = _pair(7, 12.0, t)
+    near = BEVPoseSearch()  # +-16 m
+    far = BEVPoseSearch(far_shift=40.0)
+    assert "far_shift=40.0" in repr(far) and "far_shift" not in repr(near)
+    _, tt, _ = _run(near, src, tgt)
+    assert (tt[0, :2] - T[:2, 3]).norm() > 5.0
+    q, tt, _ = _run(far, src, tgt)
+    assert (tt[0, :2] - T[:2, 3]).norm() < 0.5
+    assert rre_deg(quat_to_matrix(q), T[None, :3, :3]) < 1.0
+    # a pair the first search registers surely keeps the first search's pose, bit for bit
+    src, tgt, _ = _pair(3, 7.0, (-9.5, 1.2))
+    assert all(torch.equal(a, b) for a, b in zip(_run(near, src, tgt), _run(far, src, tgt)))
+    with pytest.raises(ValueError, match="far_shift"):
+        BEVPoseSearch(far_shift=-1.0)

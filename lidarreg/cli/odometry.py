@@ -63,7 +63,9 @@ def odometry_command(
     calib.txt has Tr (P_cam = Tr P_lidar Tr^-1, like KITTI's ground-truth files, so the output
     can be compared with poses/XX.txt directly), else in the LiDAR frame. With ground truth
     in the sequence, the KITTI metric (t_rel %, r_rel deg/100 m) is printed as well.
-    --refine gicp polishes every pairwise estimate with GICP started from it.
+    --refine gicp polishes every pairwise estimate with GICP started from it. Frames whose
+    motion from the previous frame is not accepted by its confidence are named in a warning
+    (--json: "not_accepted", the frame indices).
 
     Examples:
 
@@ -120,12 +122,15 @@ def odometry_command(
     with user_errors("--out"):
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         write_kitti_poses(out, out_poses)
+    rejected = [i for i, ok in enumerate(getattr(odo, "accepted", [])) if not ok]
     summary = {
         "frames": int(n),
         "method": odo.name,
         "out": out,
         "frame": "camera" if to_camera else "lidar",
         "ms_per_frame": float(np.mean(secs[1:]) * 1e3) if n > 1 else None,
+        "not_accepted": rejected,
+        "confidence_min": float(min(odo.confidences)) if getattr(odo, "confidences", None) else None,
     }
     gt = None
     if ds.poses is not None:
@@ -143,6 +148,10 @@ def odometry_command(
         echo_json(summary)
         return
     typer.echo(f"wrote {n} poses ({summary['frame']} frame) to {out}; {summary['ms_per_frame']:.1f} ms per frame")
+    if rejected:
+        shown = ", ".join(map(str, rejected[:20])) + (", ..." if len(rejected) > 20 else "")
+        typer.echo(f"warning: the motion to {len(rejected)} frame(s) from the one before is not accepted by its "
+                   f"confidence: {shown}", err=True)
     if gt is not None:
         typer.echo(res.format())
         if plot:

@@ -7,6 +7,7 @@ and ``odometry``.
 from __future__ import annotations
 
 import time
+import warnings
 from typing import Any, List, Optional
 
 import typer
@@ -103,6 +104,71 @@ def read_scan(path: str, what: str) -> Any:
     return points
 
 
+def _network(fn: Any) -> Any:
+    """The network behind a harness method (polished or not), or None for a classical method."""
+    inner = getattr(fn, "method", fn)  # Refined -> its method
+    return getattr(inner, "model", None)
+
+
+def describe_method(fn: Any) -> dict[str, Any]:
+    """``{"model", "sensor", "output_level"}`` of a harness method: the network's registered name,
+    the sensor preset its projection uses and the level it outputs (None where they do not apply:
+    a classical method has no model; the BEV search has a sensor, no level)."""
+    from ..models.protocol import model_sensor
+
+    net = _network(fn)
+    inner = getattr(fn, "method", fn)
+    projection = getattr(inner, "projection", None)
+    info: dict[str, Any] = {"model": None, "sensor": None, "output_level": None}
+    if net is not None:
+        hook = getattr(net, "checkpoint_spec", None)
+        spec = hook() if callable(hook) else None
+        info["model"] = spec.name if spec is not None else type(net).__name__
+        sensor = model_sensor(net)
+        info["output_level"] = getattr(getattr(net, "config", None), "output_level", None)
+    else:
+        sensor = getattr(projection, "sensor", None)
+    if sensor is not None:
+        info["sensor"] = sensor if isinstance(sensor, str) else getattr(sensor, "name", str(sensor))
+    return info
+
+
+def sensor_warnings(fn: Any, scans: dict[str, Any]) -> list[str]:
+    """Warnings for scans that do not fit the sensor a learned method projects them with: the
+    elevations of most points outside the sensor's field of view, or less than half of the
+    points kept by the projection. Each says the retained fraction and how to pass ``--sensor``."""
+    import numpy as np
+    import torch
+
+    from ..sensors import list_sensors
+
+    net = _network(fn)
+    inner = getattr(fn, "method", fn)
+    projection = getattr(net, "projection", None) if net is not None else getattr(inner, "projection", None)
+    if projection is None or not hasattr(projection, "sensor"):
+        return []
+    sensor = projection.sensor
+    out = []
+    for what, points in scans.items():
+        xyz = np.asarray(points)[:, :3].astype(np.float32)
+        xyz = xyz[np.isfinite(xyz).all(1)]
+        if len(xyz) == 0:
+            continue
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            img = projection([torch.from_numpy(np.ascontiguousarray(xyz))])
+        kept = img.stats[0].retained_fraction if img.stats else 1.0
+        elev = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+        lo, hi = np.percentile(elev, [1, 99])
+        outside = lo < sensor.fov_down - 2.0 or hi > sensor.fov_up + 2.0
+        if kept < 0.5 or outside:
+            others = ", ".join(n for n in list_sensors() if n != sensor.name)
+            out.append(f"{what}: the scan does not fit the {sensor.name} sensor: {100 * kept:.1f} % of its points "
+                       f"reach the network (elevations {lo:+.1f} to {hi:+.1f} deg, the sensor's {sensor.fov_down:+.1f} "
+                       f"to {sensor.fov_up:+.1f} deg); pass its sensor with --sensor ({others})")
+    return out
+
+
 @app.command()
 def register(
     source: str = typer.Argument(..., help="the source scan (any supported point format)"),
@@ -113,13 +179,17 @@ def register(
     imports: List[str] = import_option(),
     sensor: Optional[str] = typer.Option(None, "--sensor", help="run a learned model with this sensor preset (hdl64, vlp16, ...)"),
     refine: str = typer.Option("none", "--refine", help=REFINE_HELP),
-    as_json: bool = typer.Option(False, "--json", help='print {"transform": 4x4 rows, "seconds": s, "method": name}'),
+    as_json: bool = typer.Option(False, "--json", help='print {"transform": 4x4 rows, "seconds": s, "method": name, '
+                                 '"confidence": 0..1, "accepted": bool, "model", "sensor", "output_level", "warnings": [...]}'),
 ) -> None:
     """Register SOURCE onto TARGET: print the 4x4 that maps source points into the target frame.
 
     Without --model / --checkpoint / --method the bundled RegFormer++ weights are used;
     --refine gicp polishes their estimate with GICP. The time is that of the registration
-    alone (reading the files excluded).
+    alone (reading the files excluded). Every pose comes with a confidence in [0, 1] and
+    whether it is accepted (docs/evaluation.md); a pose that is not accepted is printed with a
+    warning on stderr (the exit status is 0 all the same). A scan that does not fit the
+    model's sensor is named in a warning with the share of its points the network sees.
 
     Examples:
 
@@ -135,16 +205,36 @@ def register(
     """
     import numpy as np
 
+    from ..evaluation.baselines import estimate
+
     src = read_scan(source, "source")
     tgt = read_scan(target, "target")
     fn = resolve_method(method, model, checkpoint, sensor, refine, imports)
-    t0 = time.perf_counter()
-    T = np.asarray(fn(src, tgt, None), dtype=np.float64)
-    seconds = time.perf_counter() - t0
+    info = describe_method(fn)
+    notes = sensor_warnings(fn, {"source": src, "target": tgt})
+    with warnings.catch_warnings(record=True) as caught:  # said once, in the output, not as raw warnings
+        warnings.simplefilter("always")
+        t0 = time.perf_counter()
+        e = estimate(fn, src, tgt)
+        seconds = time.perf_counter() - t0
+    for w in caught:
+        msg = str(w.message)
+        if msg not in notes and not (notes and "ring index" in msg):  # the sensor warning says more
+            notes.append(msg)
+    T = np.asarray(e.transform, dtype=np.float64)
+    if not e.accepted:
+        notes.append(f"the pose is not accepted: confidence {e.confidence:.3f} is below the threshold "
+                     "(the scans may not overlap, or be farther apart than the method registers)")
     if as_json:
-        echo_json({"transform": T.tolist(), "seconds": seconds, "method": fn.name})
+        echo_json({"transform": T.tolist(), "seconds": seconds, "method": fn.name, "confidence": e.confidence,
+                   "accepted": e.accepted, **info, "warnings": notes})
         return
+    what = ", ".join(f"{k} {v}" for k, v in info.items() if v is not None)
     typer.echo(f"# {fn.name}: {source} -> {target} (maps source points into the target frame)")
+    typer.echo(f"# {what + '; ' if what else ''}confidence {e.confidence:.3f}, "
+               f"{'accepted' if e.accepted else 'NOT accepted'}")
     for row in T:
         typer.echo(" ".join(f"{v: .9f}" for v in row))
     typer.echo(f"# time: {seconds * 1e3:.1f} ms")
+    for note in notes:
+        typer.echo(f"warning: {note}", err=True)

@@ -11,7 +11,10 @@ one from a name or a checkpoint path, optionally polished by GICP (``refine="gic
 (``init=None``, every method alike), times only that call (``time.perf_counter``; reading
 the files is excluded), and scores the estimate against the pair's ground truth with
 :mod:`lidarreg.metrics` (RTE, RRE, RR over N, means over successful **and** all pairs,
-per-sequence rows).
+per-sequence rows). Every estimate carries a confidence
+(:func:`lidarreg.evaluation.baselines.estimate`: the network's own, else the pose scored by
+:func:`~lidarreg.evaluation.baselines.score_pose`, untimed), summarised by the AUROC of the
+confidence against success and the shares of successes and failures accepted.
 
 Pairs come from a protocol of :mod:`lidarreg.pairs` or a published list
 (:func:`parse_protocol`): ``frame-gap:K`` (HRegNet / RegFormer, ``i -> i + K``, ground truth
@@ -37,7 +40,8 @@ from typing import Any
 import numpy as np
 
 from .baselines import BASELINES, REFINERS, Estimate, Refined, baseline_name, estimate, make_baseline, make_refiner, score_pose
-from .metrics import RegistrationSummary, per_sequence_summaries, registration_errors, summarize
+from .metrics import (ConfidenceSummary, RegistrationSummary, per_sequence_summaries, registration_errors, summarize,
+                      summarize_confidence)
 from ..data.pairs import Consecutive, FrameGap, MinDistance, Pair, PairProtocol, read_geotransformer_pkl, read_hregnet_list
 
 __all__ = [
@@ -313,7 +317,8 @@ def parse_protocol(spec: str) -> PairProtocol | list[Pair]:
 # ----------------------------------------------------------------------------- results
 @dataclass(frozen=True)
 class PairRecord:
-    """One evaluated pair: labels, errors (m, degrees), the method's time (s), the estimate."""
+    """One evaluated pair: labels, errors (m, degrees), the method's time (s), the estimate, its
+    confidence in [0, 1] and whether it was accepted."""
 
     sequence: str
     source_index: int
@@ -323,6 +328,8 @@ class PairRecord:
     seconds: float
     success: bool
     transform: np.ndarray = field(repr=False)
+    confidence: float = float("nan")
+    accepted: bool = False
 
 
 @dataclass(frozen=True)
@@ -334,6 +341,9 @@ class EvaluationResult:
         records: one :class:`PairRecord` per pair, in evaluation order.
         summary: over all pairs; per_sequence: one summary per sequence label.
         ms_per_pair: mean time of the method's call (ms); seconds_total: their sum.
+
+    :attr:`confidence` summarises the confidence against success (AUROC, the shares of
+    successes and failures accepted).
     """
 
     method: str
@@ -343,6 +353,12 @@ class EvaluationResult:
     per_sequence: dict[str, RegistrationSummary]
     ms_per_pair: float
     seconds_total: float
+
+    @property
+    def confidence(self) -> ConfidenceSummary:
+        """AUROC of the confidence against success and the shares accepted (:class:`ConfidenceSummary`)."""
+        return summarize_confidence([r.confidence for r in self.records], [r.accepted for r in self.records],
+                                    [r.success for r in self.records])
 
     @property
     def rte(self) -> np.ndarray:
@@ -356,9 +372,10 @@ class EvaluationResult:
 
     def to_dict(self, *, pairs: bool = False) -> dict[str, Any]:
         """JSON-ready: the summary's fields at the top level (``pairs``, ``rr``, ``rte_mean_success``,
-        ...), ``ms_per_pair``, ``method``, ``protocol``, ``per_sequence``; with ``pairs=True`` also
-        ``per_pair`` rows."""
+        ...), ``ms_per_pair``, ``method``, ``protocol``, ``confidence`` (:attr:`confidence`),
+        ``per_sequence``; with ``pairs=True`` also ``per_pair`` rows."""
         out: dict[str, Any] = {"method": self.method, "protocol": self.protocol, **self.summary.to_dict()}
+        out["confidence"] = self.confidence.to_dict()
         out["ms_per_pair"] = None if math.isnan(self.ms_per_pair) else self.ms_per_pair
         out["seconds_total"] = self.seconds_total
         out["per_sequence"] = {k: {**v.to_dict(), "ms_per_pair": _ms(self, k)} for k, v in self.per_sequence.items()}
@@ -366,14 +383,14 @@ class EvaluationResult:
             out["per_pair"] = [
                 {"sequence": r.sequence, "source": r.source_index, "target": r.target_index,
                  "rte": None if math.isnan(r.rte) else r.rte, "rre": None if math.isnan(r.rre) else r.rre,
-                 "ms": r.seconds * 1e3, "success": r.success}
+                 "ms": r.seconds * 1e3, "success": r.success, "confidence": r.confidence, "accepted": r.accepted}
                 for r in self.records
             ]
         return out
 
     def format(self) -> str:
         """The report: the summary, then one row per sequence."""
-        lines = [f"method: {self.method}   pairs: {self.protocol}", self.summary.format(),
+        lines = [f"method: {self.method}   pairs: {self.protocol}", self.summary.format(), self.confidence.format(),
                  f"time: {self.ms_per_pair:.1f} ms per pair (method only)"]
         if self.per_sequence:
             lines.append("")
@@ -392,13 +409,16 @@ class EvaluationResult:
         return "\n".join(lines)
 
     def write_csv(self, path: str | os.PathLike[str]) -> Path:
-        """Per-pair rows: sequence, source, target, rte_m, rre_deg, ms, success, then the 12 numbers of the estimate."""
+        """Per-pair rows: sequence, source, target, rte_m, rre_deg, ms, success, confidence, accepted,
+        then the 12 numbers of the estimate."""
         out = Path(path)
         with open(out, "w", encoding="utf-8") as f:
-            f.write("sequence,source,target,rte_m,rre_deg,ms,success," + ",".join(f"T{i}{j}" for i in range(3) for j in range(4)) + "\n")
+            f.write("sequence,source,target,rte_m,rre_deg,ms,success,confidence,accepted,"
+                    + ",".join(f"T{i}{j}" for i in range(3) for j in range(4)) + "\n")
             for r in self.records:
                 T = ",".join(repr(float(x)) for x in r.transform[:3].ravel())
-                f.write(f"{r.sequence},{r.source_index},{r.target_index},{r.rte!r},{r.rre!r},{r.seconds * 1e3!r},{int(r.success)},{T}\n")
+                f.write(f"{r.sequence},{r.source_index},{r.target_index},{r.rte!r},{r.rre!r},{r.seconds * 1e3!r},"
+                        f"{int(r.success)},{r.confidence!r},{int(r.accepted)},{T}\n")
         return out
 
 
@@ -547,19 +567,24 @@ def evaluate(
         src, tgt = cache.get(label, ds, pair.source_index), cache.get(label, ds, pair.target_index)
         for _ in range(int(warmup)):
             method(src, tgt, None)
+    own = callable(getattr(method, "estimate", None))
     bar = tqdm(tasks, desc=f"eval {name}", unit="pair", disable=not progress)
     for label, ds, pair in bar:
         src = cache.get(label, ds, pair.source_index)
         tgt = cache.get(label, ds, pair.target_index)
         t0 = time.perf_counter()
-        T = method(src, tgt, None)
+        e = method.estimate(src, tgt, None) if own else None  # a network's confidence comes with its pose
+        T = e.transform if own else method(src, tgt, None)
         dt = time.perf_counter() - t0
         T = np.asarray(T, dtype=np.float64)
+        if T.shape == (4, 4) and not own:  # the confidence of a plain method's pose, untimed
+            e = score_pose(src, tgt, T)
         if T.shape != (4, 4):
             raise RuntimeError(f"{name} returned a transform of shape {T.shape}, expected (4, 4)")
         e_t, e_r = registration_errors(T, pair.T_source_to_target)
         ok = bool(e_t[0] < rte_threshold and e_r[0] < rre_threshold)
-        records.append(PairRecord(label, pair.source_index, pair.target_index, float(e_t[0]), float(e_r[0]), dt, ok, T))
+        records.append(PairRecord(label, pair.source_index, pair.target_index, float(e_t[0]), float(e_r[0]), dt, ok, T,
+                                  float(e.confidence), bool(e.accepted)))
         if progress:
             n_ok = sum(r.success for r in records)
             bar.set_postfix(RR=f"{100 * n_ok / len(records):.1f}%", ms=f"{dt * 1e3:.0f}")

@@ -40,7 +40,10 @@ from ..geometry import as_transforms, rre_deg, rte
 __all__ = [
     "DEFAULT_RRE_THRESHOLDS",
     "DEFAULT_RTE_THRESHOLDS",
+    "ConfidenceSummary",
     "RegistrationSummary",
+    "auroc",
+    "summarize_confidence",
     "per_sequence_summaries",
     "recall_curve",
     "registration_errors",
@@ -261,3 +264,78 @@ def recall_curve(
             other = np.ones(n, bool) if rte_threshold is None else t < rte_threshold
             e = np.where(other, r, np.nan)
         return (e[None, :] < x[:, None]).sum(1) / n
+
+
+# ---------------------------------------------------------------------------- confidence
+def auroc(score: object, positive: object) -> float:
+    """Area under the ROC curve of ``score`` (N,) for the (N,) bool labels ``positive``: the
+    probability that a random positive scores above a random negative, ties counting half
+    (the Mann-Whitney statistic). NaN without a positive or without a negative."""
+    s = np.asarray(score, dtype=np.float64).ravel()
+    y = np.asarray(positive, dtype=bool).ravel()
+    if s.shape != y.shape:
+        raise ValueError(f"score and positive must have the same length, got {s.shape} and {y.shape}")
+    pos, neg = s[y], s[~y]
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    order = np.argsort(np.concatenate([pos, neg]), kind="mergesort")
+    ranks = np.empty(len(order), dtype=np.float64)
+    allv = np.concatenate([pos, neg])[order]
+    # average ranks of ties
+    i = 0
+    while i < len(allv):
+        j = i
+        while j + 1 < len(allv) and allv[j + 1] == allv[i]:
+            j += 1
+        ranks[order[i:j + 1]] = 0.5 * (i + j) + 1.0
+        i = j + 1
+    r_pos = ranks[: len(pos)].sum()
+    return float((r_pos - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
+
+
+@dataclass(frozen=True)
+class ConfidenceSummary:
+    """How well a method's confidence tells its successes from its failures.
+
+    Attributes:
+        auroc: of the confidence against success (NaN without a success or without a failure).
+        accepted: the share of all pairs accepted.
+        accepted_successes: the share of the successful pairs accepted (NaN without one).
+        accepted_failures: the share of the failed pairs accepted (NaN without one).
+        successes, failures: their counts.
+    """
+
+    auroc: float
+    accepted: float
+    accepted_successes: float
+    accepted_failures: float
+    successes: int
+    failures: int
+
+    def to_dict(self) -> dict:
+        """JSON-ready (NaN becomes None)."""
+        return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in asdict(self).items()}
+
+    def format(self) -> str:
+        def pct(x: float) -> str:
+            return "n/a" if math.isnan(x) else f"{100 * x:.1f} %"
+
+        au = "n/a" if math.isnan(self.auroc) else f"{self.auroc:.3f}"
+        return (f"confidence: AUROC {au}; accepted {pct(self.accepted)} of all pairs, "
+                f"{pct(self.accepted_successes)} of the {self.successes} successes, "
+                f"{pct(self.accepted_failures)} of the {self.failures} failures")
+
+
+def summarize_confidence(confidence: object, accepted: object, success: object) -> ConfidenceSummary:
+    """The :class:`ConfidenceSummary` of (N,) confidences, (N,) bool acceptances and (N,) bool successes."""
+    c = np.asarray(confidence, dtype=np.float64).ravel()
+    a = np.asarray(accepted, dtype=bool).ravel()
+    y = np.asarray(success, dtype=bool).ravel()
+    if not (c.shape == a.shape == y.shape):
+        raise ValueError(f"confidence, accepted and success must have the same length, got {c.shape}, {a.shape}, {y.shape}")
+
+    def share(m: np.ndarray) -> float:
+        return float(a[m].mean()) if m.any() else float("nan")
+
+    return ConfidenceSummary(auroc(c, y), float(a.mean()) if len(a) else float("nan"), share(y), share(~y),
+                             int(y.sum()), int((~y).sum()))

@@ -435,6 +435,9 @@ class PairwiseOdometry:
         constant_velocity: give the method the previous relative motion as its initial
             guess; ``None`` (default): when the method says it uses one (``uses_init``,
             the ICP baselines), not for learned models, which regress the full motion.
+
+    Every step's pose comes with its confidence (:func:`lidarreg.evaluation.baselines.estimate`):
+    ``confidences`` and ``accepted`` hold one entry per scan (the first scan's: 1.0, True).
     """
 
     def __init__(self, method: Any, *, constant_velocity: bool | None = None) -> None:
@@ -447,16 +450,26 @@ class PairwiseOdometry:
         self.pose = np.eye(4)
         self._last = None
         self._delta = np.eye(4)
+        self.confidences: list[float] = []
+        self.accepted: list[bool] = []
 
     def step(self, points: np.ndarray) -> np.ndarray:
         """Add the next scan; returns its (4, 4) pose in the frame of the first scan."""
+        from .baselines import estimate
+
         if self._last is not None:
             init = self._delta if self.constant_velocity else None
-            T = np.asarray(self.method(points, self._last, init), dtype=np.float64)
+            e = estimate(self.method, points, self._last, init)
+            T = np.asarray(e.transform, dtype=np.float64)
             if T.shape != (4, 4) or not np.all(np.isfinite(T)):
                 raise RuntimeError(f"{self.name} returned a non-finite or mis-shaped transform {T.shape}")
             self._delta = T
             self.pose = self.pose @ T
+            self.confidences.append(float(e.confidence))
+            self.accepted.append(bool(e.accepted))
+        else:
+            self.confidences.append(1.0)
+            self.accepted.append(True)
         self._last = points
         return self.pose.copy()
 
@@ -467,7 +480,9 @@ class KissICPOdometry:
 
     Configuration: KISS-ICP's defaults (max range 100 m, voxel 1 m, 20 points per voxel),
     no deskewing (KITTI odometry scans are already motion-compensated and carry no per-point
-    times), 1 thread. Needs the optional ``kiss-icp`` package.
+    times), 1 thread. Needs the optional ``kiss-icp`` package. ``confidences`` / ``accepted``:
+    of each scan's motion from the previous scan
+    (:func:`lidarreg.evaluation.baselines.score_pose`; the first scan's: 1.0, True).
     """
 
     name = "kiss-icp"
@@ -484,12 +499,24 @@ class KissICPOdometry:
         from kiss_icp.kiss_icp import KissICP
 
         self._pipeline = KissICP(self._config)
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self.confidences: list[float] = []
+        self.accepted: list[bool] = []
 
     def step(self, points: np.ndarray) -> np.ndarray:
-        from .baselines import xyz64
+        from .baselines import score_pose, xyz64
 
         self._pipeline.register_frame(xyz64("points", points), np.zeros(0))
-        return np.array(self._pipeline.last_pose, dtype=np.float64)
+        pose = np.array(self._pipeline.last_pose, dtype=np.float64)
+        if self._last is None:
+            self.confidences.append(1.0)
+            self.accepted.append(True)
+        else:
+            e = score_pose(points, self._last[0], np.linalg.inv(self._last[1]) @ pose)
+            self.confidences.append(e.confidence)
+            self.accepted.append(e.accepted)
+        self._last = (points, pose)
+        return pose
 
 
 def run_odometry(

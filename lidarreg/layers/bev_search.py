@@ -95,6 +95,15 @@ class BEVSearchOutput(NamedTuple):
     """(B,) overlap of the best placement (structure cells)."""
 
 
+class _Placement(NamedTuple):
+    """The best levelled motion ``p_t = Rz(psi) p_s + (s, 0)`` of a correlation."""
+
+    psi: Tensor  # (B,) yaw (radians)
+    shift: Tensor  # (B, 2) metres
+    best: Tensor  # (B,) overlap (cells)
+    normalised: Tensor  # (B,) overlap / the smaller map's structure cells
+
+
 class BEVPoseSearch(nn.Module):
     """Yaw and translation of a source cloud onto a target by structure-map correlation.
 
@@ -108,6 +117,16 @@ class BEVPoseSearch(nn.Module):
         min_height: vertical span that makes a cell structure (m), see :func:`bev_structure_map`.
         tilt: ``"ground"`` (level both scans by their ground planes) or ``"given"`` (keep the
             roll and pitch of the given rotation).
+        far_shift: a second, far search over ``[-far_shift, far_shift]`` (m) for the pairs whose
+            first search is unsure (0: none): every yaw of the circle on coarse maps
+            (``far_cell``, ``far_extent``), then the fine maps around the coarse peak; it
+            replaces the first result where it lays more of the structure onto itself.
+        far_cell: cell of the far search's coarse maps (m).
+        far_extent: half side of the far search's coarse maps (m).
+        retry_below: the far search runs for the pairs whose first search's overlap, divided
+            by the smaller map's structure cells, is below this.
+        far_candidates: the far search refines the peaks of this many of the best coarse yaws
+            (a street seen from far looks alike turned by 90 or 180 degrees on coarse maps).
 
     ``forward(src_xyz (B, N, 3), src_mask (B, N), tgt_xyz (B, M, 3), tgt_mask (B, M), q (B, 4))``
     returns a :class:`BEVSearchOutput` ``(q (B, 4), t (B, 3), score (B,))`` such that
@@ -119,7 +138,8 @@ class BEVPoseSearch(nn.Module):
 
     def __init__(self, cell: float = 1.0, extent: float = 40.0, max_shift: float = 16.0,
                  yaw_range_deg: float = 180.0, yaw_step_deg: float = 1.5, min_height: float = 0.3,
-                 tilt: str = "ground") -> None:
+                 tilt: str = "ground", far_shift: float = 0.0, far_cell: float = 2.0, far_extent: float = 60.0,
+                 retry_below: float = 0.5, far_candidates: int = 6) -> None:
         super().__init__()
         if tilt not in ("ground", "given"):
             raise ValueError(f"BEVPoseSearch: tilt must be 'ground' or 'given', got {tilt!r}")
@@ -128,27 +148,120 @@ class BEVPoseSearch(nn.Module):
             raise ValueError(f"BEVPoseSearch: cell, extent, yaw_step_deg must be positive and max_shift, "
                              f"yaw_range_deg non-negative, got cell={cell}, extent={extent}, "
                              f"max_shift={max_shift}, yaw_range_deg={yaw_range_deg}, yaw_step_deg={yaw_step_deg}")
+        if far_shift < 0 or far_cell <= 0 or far_extent <= 0 or int(far_candidates) < 1:
+            raise ValueError(f"BEVPoseSearch: far_shift must be non-negative, far_cell and far_extent positive, got "
+                             f"far_shift={far_shift}, far_cell={far_cell}, far_extent={far_extent}, far_candidates={far_candidates}")
         self.cell, self.extent, self.min_height = float(cell), float(extent), float(min_height)
         self.shift_cells = int(math.ceil(max_shift / cell))
         self.full_circle = yaw_range_deg >= 180.0
-        if self.full_circle:  # every yaw once, [-180, 180) in equal steps close to yaw_step_deg
-            n_full = max(int(math.ceil(360.0 / yaw_step_deg - 1e-9)), 1)
-            offsets = (torch.arange(n_full, dtype=torch.float64) * (2 * math.pi / n_full) - math.pi).float()
+        self.far_cell, self.retry_below, self.far_candidates = float(far_cell), float(retry_below), int(far_candidates)
+        self.far_shift_cells = int(math.ceil(far_shift / far_cell)) if far_shift > max_shift else 0
+        # the far maps reach ``far_extent``: that many whole cells around the first search's maps
+        self.far_margin = max(int(math.ceil((far_extent - extent) / cell)), 0) if self.far_shift_cells else 0
+        self.far_extent = self.extent + self.far_margin * self.cell
+        n_full = max(int(math.ceil(360.0 / yaw_step_deg - 1e-9)), 1)  # every yaw once, [-180, 180) in equal steps
+        circle = (torch.arange(n_full, dtype=torch.float64) * (2 * math.pi / n_full) - math.pi).float()
+        if self.full_circle:
+            offsets = circle
         else:
             n = int(math.floor(yaw_range_deg / yaw_step_deg + 1e-9))
             offsets = torch.arange(-n, n + 1, dtype=torch.float32) * math.radians(yaw_step_deg)
         self.register_buffer("yaw_offsets", offsets, persistent=False)
+        self.register_buffer("far_yaw_offsets", circle, persistent=False)
+        # the far search's fine stage: two coarse yaw steps and cells around the coarse peak
+        fine = torch.arange(-2, 3, dtype=torch.float32) * (2 * math.pi / n_full)
+        self.register_buffer("fine_yaw_offsets", fine, persistent=False)
 
     def extra_repr(self) -> str:
+        far = (f", far_shift={self.far_shift_cells * self.far_cell}, far_cell={self.far_cell}, "
+               f"far_extent={self.far_extent}, retry_below={self.retry_below}, far_candidates={self.far_candidates}"
+               if self.far_shift_cells else "")
         return (f"cell={self.cell}, extent={self.extent}, max_shift={self.shift_cells * self.cell}, "
-                f"yaw_candidates={self.yaw_offsets.numel()}, min_height={self.min_height}, tilt={self.tilt}")
+                f"yaw_candidates={self.yaw_offsets.numel()}, min_height={self.min_height}, tilt={self.tilt}{far}")
+
+    def _correlate(self, smap: Tensor, tmap: Tensor, yaw: Tensor, offsets: Tensor, *, cell: float, shift_cells: int,
+                   circular: bool, centre: Tensor | None = None, top: int = 1) -> _Placement:
+        """The best levelled motions of (B, G, G) structure maps of ``cell``-sized cells: yaws
+        ``yaw + offsets``, shifts within ``shift_cells`` cells of ``centre`` ((B, 2) whole cells,
+        None: zero). ``top > 1``: the best placement of each of the ``top`` best yaws (at least
+        three steps apart), (B, top) fields."""
+        B, G = smap.shape[0], smap.shape[-1]
+        c, S = cell, shift_cells
+        extent = 0.5 * G * c
+        axis = (torch.arange(G, device=smap.device, dtype=torch.float32) + 0.5) * c - extent
+        # rotate the source maps by every candidate yaw (nearest-cell resampling of the centres)
+        psi = yaw[:, None] + offsets[None]  # (B, Y)
+        Y = psi.shape[1]
+        b_idx, ii, jj = torch.nonzero(smap > 0, as_tuple=True)
+        x, y = axis[ii], axis[jj]
+        cp, sp = torch.cos(psi[b_idx]), torch.sin(psi[b_idx])  # (P, Y)
+        xr, yr = cp * x[:, None] - sp * y[:, None], sp * x[:, None] + cp * y[:, None]
+        ri = torch.floor((xr + extent) / c).long()
+        rj = torch.floor((yr + extent) / c).long()
+        if centre is not None:
+            ri, rj = ri + centre[b_idx, 0:1], rj + centre[b_idx, 1:2]
+        inside = (ri >= 0) & (ri < G) & (rj >= 0) & (rj < G)
+        k = (b_idx[:, None] * Y + torch.arange(Y, device=smap.device)[None]).expand_as(ri)
+        rotated = torch.zeros(B * Y * G * G + 1, dtype=torch.bool, device=smap.device)  # the last cell takes what falls outside
+        rotated[torch.where(inside, k * G * G + ri * G + rj, B * Y * G * G)] = True
+        # count, for every yaw and shift, the rotated source cells that land on target structure
+        # (exact integer counts: the sparse kernel visits the ~10 % set cells only)
+        score = shift_overlap(tmap > 0, rotated[:-1].view(B, Y, G, G), S).float()  # (B, Y, 2S+1, 2S+1)
+        per_yaw, arg = score.flatten(2).max(2)  # (B, Y)
+        if top == 1:
+            best, yi = per_yaw.max(1)
+            yi = yi[:, None]
+        else:  # the best yaws, each suppressing its neighbours (within two steps, circularly)
+            ranked = per_yaw.clone()
+            picks = []
+            near = torch.arange(-2, 3, device=score.device)
+            for _ in range(min(top, Y)):
+                yk = ranked.argmax(1)
+                picks.append(yk)
+                ranked.scatter_(1, (yk[:, None] + near[None]) % Y, -1.0)
+            yi = torch.stack(picks, 1)  # (B, K)
+        K = yi.shape[1]
+        b = torch.arange(B, device=score.device)[:, None].expand(B, K)
+        rem = arg.gather(1, yi)
+        si, sj = rem // (2 * S + 1), rem % (2 * S + 1)
+        bf, yf, sif, sjf = b.reshape(-1), yi.reshape(-1), si.reshape(-1), sj.reshape(-1)
+        sub = score[bf, yf]  # (B K, 2S + 1, 2S + 1)
+        di = _parabolic(sub, sif, sjf, 1).view(B, K)
+        dj = _parabolic(sub, sif, sjf, 2).view(B, K)
+        dy = _parabolic(score[bf, :, sif, sjf][:, :, None], yf, torch.zeros_like(yf), 1,
+                        circular=circular).view(B, K)  # yaw, in steps
+        off = torch.zeros(B, 2, device=score.device, dtype=torch.long) if centre is None else centre
+        shift = torch.stack([(si - S + off[:, :1]).float() + di, (sj - S + off[:, 1:]).float() + dj], -1) * c
+        step = offsets[1] - offsets[0] if Y > 1 else offsets.new_zeros(())
+        best = score[bf, yf, sif, sjf].view(B, K)
+        smaller = torch.minimum(smap.flatten(1).sum(1), tmap.flatten(1).sum(1)).clamp_min(1.0)[:, None]
+        out = _Placement(yaw[:, None] + offsets[yi] + dy * step, shift, best, best / smaller)
+        return out if top > 1 else _Placement(*(v[:, 0] for v in out))
+
+    def _far(self, smap: Tensor, tmap: Tensor, yaw: Tensor) -> _Placement:
+        """The far search on (B, G, G) fine maps over ``[-far_extent, far_extent)``: the whole
+        circle on the coarse maps (``far_cell``, max-pooled), then the fine maps around each of
+        the best coarse yaws' peaks; the placement whose fine overlap is the largest."""
+        f = max(int(round(self.far_cell / self.cell)), 1)
+        coarse_s = torch.nn.functional.max_pool2d(smap[:, None], f)[:, 0]
+        coarse_t = torch.nn.functional.max_pool2d(tmap[:, None], f)[:, 0]
+        K = self.far_candidates
+        coarse = self._correlate(coarse_s, coarse_t, yaw, self.far_yaw_offsets, cell=self.cell * f,
+                                 shift_cells=self.far_shift_cells, circular=True, top=K)  # (B, K)
+        B = smap.shape[0]
+        K = coarse.psi.shape[1]
+        rep = lambda x: x.repeat_interleave(K, 0)  # noqa: E731
+        centre = torch.round(coarse.shift.reshape(B * K, 2) / self.cell).long()
+        fine = self._correlate(rep(smap), rep(tmap), coarse.psi.reshape(-1), self.fine_yaw_offsets, cell=self.cell,
+                               shift_cells=f + 1, circular=False, centre=centre)
+        pick = fine.normalised.view(B, K).argmax(1) + torch.arange(B, device=smap.device) * K
+        return _Placement(*(v[pick] for v in fine))
 
     @torch.no_grad()
     def _search(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
                 R: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """(yaw correction (B,), rotation (B, 3, 3), translation (B, 3), score (B,), levelled (B,) bool)."""
         B = src_xyz.shape[0]
-        c, S = self.cell, self.shift_cells
         # the source's structure cells, levelled (by its ground, or by the given roll / pitch), as 2-D centres
         R = R.float()
         yaw = torch.atan2(R[:, 1, 0], R[:, 0, 0])
@@ -164,45 +277,27 @@ class BEVPoseSearch(nn.Module):
             height = torch.where(levelled, gt.height - gs.height, height)
         src = src_xyz.detach().float() @ src_level.transpose(1, 2)
         tgt = tgt_xyz.detach().float() @ tgt_level.transpose(1, 2)
-        smap, tmap = _for_both(partial(bev_structure_map, cell=c, extent=self.extent, min_height=self.min_height),
+        # the maps once, over the far search's extent where there is one (the first search's is its centre)
+        extent = self.extent + self.far_margin * self.cell
+        smap, tmap = _for_both(partial(bev_structure_map, cell=self.cell, extent=extent, min_height=self.min_height),
                                src, src_mask, tgt, tgt_mask)
-        G = smap.shape[-1]
-        axis = (torch.arange(G, device=smap.device, dtype=torch.float32) + 0.5) * c - self.extent
-        # rotate the source maps by every candidate yaw (nearest-cell resampling of the centres)
-        psi = yaw[:, None] + self.yaw_offsets[None]  # (B, Y)
-        Y = psi.shape[1]
-        b_idx, ii, jj = torch.nonzero(smap > 0, as_tuple=True)
-        x, y = axis[ii], axis[jj]
-        cp, sp = torch.cos(psi[b_idx]), torch.sin(psi[b_idx])  # (P, Y)
-        xr, yr = cp * x[:, None] - sp * y[:, None], sp * x[:, None] + cp * y[:, None]
-        ri = torch.floor((xr + self.extent) / c).long()
-        rj = torch.floor((yr + self.extent) / c).long()
-        inside = (ri >= 0) & (ri < G) & (rj >= 0) & (rj < G)
-        k = (b_idx[:, None] * Y + torch.arange(Y, device=smap.device)[None]).expand_as(ri)
-        rotated = torch.zeros(B * Y * G * G + 1, dtype=torch.bool, device=smap.device)  # the last cell takes what falls outside
-        rotated[torch.where(inside, k * G * G + ri * G + rj, B * Y * G * G)] = True
-        # count, for every yaw and shift, the rotated source cells that land on target structure
-        # (exact integer counts: the sparse kernel visits the ~10 % set cells only)
-        score = shift_overlap(tmap > 0, rotated[:-1].view(B, Y, G, G), S).float()  # (B, Y, 2S+1, 2S+1)
-        flat = score.flatten(1)
-        best, arg = flat.max(1)
-        yi, rem = arg // ((2 * S + 1) ** 2), arg % ((2 * S + 1) ** 2)
-        si, sj = rem // (2 * S + 1), rem % (2 * S + 1)
-        b = torch.arange(B, device=score.device)
-        sub = score[b, yi]  # (B, 2S + 1, 2S + 1)
-        di = _parabolic(sub, si, sj, 1)
-        dj = _parabolic(sub, si, sj, 2)
-        dy = _parabolic(score[b, :, si, sj][:, :, None], yi, torch.zeros_like(yi), 1,
-                        circular=self.full_circle)  # yaw, in steps
-        t = torch.zeros(B, 3, device=score.device)
-        t[:, 0] = (si.float() - S + di) * c
-        t[:, 1] = (sj.float() - S + dj) * c
-        t[:, 2] = height
-        step = self.yaw_offsets[1] - self.yaw_offsets[0] if Y > 1 else self.yaw_offsets.new_zeros(())
-        dyaw = self.yaw_offsets[yi] + dy * step
+        m = self.far_margin
+        inner = (slice(None), slice(m, smap.shape[1] - m), slice(m, smap.shape[2] - m))
+        found = self._correlate(smap[inner], tmap[inner], yaw, self.yaw_offsets, cell=self.cell,
+                                shift_cells=self.shift_cells, circular=self.full_circle)
+        psi, shift, best = found.psi, found.shift, found.best
+        if self.far_shift_cells:
+            unsure = (found.normalised < self.retry_below).nonzero().squeeze(1)
+            if unsure.numel():
+                far = self._far(smap[unsure], tmap[unsure], yaw[unsure])
+                better = far.normalised > found.normalised[unsure]
+                take = unsure[better]
+                psi, shift, best = psi.clone(), shift.clone(), best.clone()
+                psi[take], shift[take], best[take] = far.psi[better], far.shift[better], far.best[better]
+        t = torch.cat([shift, height[:, None]], -1)
         # source -> target: undo the target's levelling after the levelled motion
-        rot = tgt_level.transpose(1, 2) @ _rot_z(yaw + dyaw) @ src_level
-        return dyaw, rot, (tgt_level.transpose(1, 2) @ t[..., None])[..., 0], best, levelled
+        rot = tgt_level.transpose(1, 2) @ _rot_z(psi) @ src_level
+        return psi - yaw, rot, (tgt_level.transpose(1, 2) @ t[..., None])[..., 0], best, levelled
 
     def forward(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
                 q: Tensor) -> BEVSearchOutput:

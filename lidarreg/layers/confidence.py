@@ -7,8 +7,8 @@ of the target and of the source moved by ``T``, both in the target frame:
 
     overlap = sum_cells S_T(u) * D(T)(u),     confidence = overlap / (min(|S_T|, |T|) + prior)
 
-where ``S_T`` is the moved source's map, ``D(T)`` the target's map dilated by ``tolerance``
-cells (a pose within a cell of the truth keeps its overlap), ``|.|`` the cells of structure of a map
+where ``S_T`` is the moved source's map, ``D(T)`` the target's map (dilated by ``tolerance``
+cells if asked: a looser pose keeps more of its overlap, but so does a wrong one), ``|.|`` the cells of structure of a map
 and ``prior`` a number of cells that keeps a scan with little structure (an open field, a
 quarter of a scan) from scoring high by chance. It is in [0, 1]: the fraction of the smaller
 map's structure that the pose explains. Normalising by the smaller map makes a cropped scan
@@ -31,9 +31,9 @@ from .checks import check_mask, check_tensor
 __all__ = ["DEFAULT_PRIOR", "DEFAULT_THRESHOLD", "PoseConfidence"]
 
 #: cells of structure added to the normaliser (a map of few cells cannot score high)
-DEFAULT_PRIOR = 20.0
+DEFAULT_PRIOR = 40.0
 #: ``confidence >= DEFAULT_THRESHOLD``: the pose is accepted (docs/evaluation.md)
-DEFAULT_THRESHOLD = 0.35
+DEFAULT_THRESHOLD = 0.43
 
 
 class PoseConfidence(nn.Module):
@@ -43,7 +43,8 @@ class PoseConfidence(nn.Module):
         cell, extent, min_height: of the structure maps (:func:`bev_structure_map`; the BEV
             search's settings: 1 m cells over ``[-40, 40)`` m, 0.3 m of vertical span).
         prior: cells of structure added to the normaliser (:data:`DEFAULT_PRIOR`).
-        tolerance: the target's map is dilated by this many cells (1: a 3 x 3 neighbourhood).
+        tolerance: the target's map is dilated by this many cells (0: none, the default; 1: a
+            3 x 3 neighbourhood, which lets wrong poses score higher too).
         threshold: ``accept`` is ``confidence >= threshold`` (:data:`DEFAULT_THRESHOLD`).
 
     ``forward(src_xyz (B, N, 3), src_mask (B, N), tgt_xyz (B, M, 3), tgt_mask (B, M),
@@ -52,7 +53,7 @@ class PoseConfidence(nn.Module):
     """
 
     def __init__(self, cell: float = 1.0, extent: float = 40.0, min_height: float = 0.3,
-                 prior: float = DEFAULT_PRIOR, threshold: float = DEFAULT_THRESHOLD, tolerance: int = 1) -> None:
+                 prior: float = DEFAULT_PRIOR, threshold: float = DEFAULT_THRESHOLD, tolerance: int = 0) -> None:
         super().__init__()
         if cell <= 0 or extent <= 0 or prior < 0 or not 0.0 <= threshold <= 1.0 or int(tolerance) < 0:
             raise ValueError(f"PoseConfidence: cell and extent must be positive, prior and tolerance >= 0 and "

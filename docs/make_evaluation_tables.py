@@ -1,0 +1,149 @@
+"""Print the tables of docs/evaluation.md from the code as it is: the confidence on the hard
+validation set, far pairs, and the example table of ``lidarreg eval``.
+
+Every row is given for the bundled network and for its BEV search alone (``bev-search``, no
+learned weight) on the same pairs:
+
+* ``hard``: the calibration and the held-out drives of :mod:`lidarreg.evaluation.hard_set`
+  (seeds 6000-6003, 6100-6103): RR, the AUROC of the confidence against success, and the
+  shares of successes and failures accepted at the default threshold, per set and per kind;
+* ``far``: a held-out drive (seed 6200, 200 frames), pairs 20-40 m apart in both orders
+  (every 7th frame with the frames 20-40 m from it, 15 of them spread over the distances),
+  and ``lidarreg eval --protocol min-distance:10`` / ``min-distance:20`` on the same drive;
+* ``example``: ``lidarreg eval --protocol frame-gap:10`` on a 60-frame drive (seed 0).
+
+Scans are simulated once into ``--cache`` (default ``.cache``, git-ignored).
+
+Usage::
+
+    python docs/make_evaluation_tables.py [hard] [far] [example] [--cache .cache]
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from lidarreg.evaluation.baselines import estimate  # noqa: E402
+from lidarreg.evaluation.harness import evaluate, get_method, open_kitti  # noqa: E402
+from lidarreg.evaluation.hard_set import CALIBRATION_SEEDS, TEST_SEEDS, hard_pairs  # noqa: E402
+from lidarreg.evaluation.metrics import registration_errors, summarize_confidence  # noqa: E402
+
+METHODS = (("bundled network", "pretrained"), ("BEV search alone", "bev-search"))
+
+
+def _pct(x: float) -> str:
+    return "n/a" if x != x else f"{100 * x:.1f} %"
+
+
+def _scored(method, pairs):
+    """(success (P,), confidence (P,), accepted (P,)) of a method on hard pairs."""
+    ok, conf, acc = [], [], []
+    for p in pairs:
+        e = estimate(method, p.source, p.target)
+        if p.T is None:
+            ok.append(False)
+        else:
+            rte, rre = registration_errors(e.transform, p.T)
+            ok.append(bool(rte[0] < 2.0 and rre[0] < 5.0))
+        conf.append(e.confidence)
+        acc.append(e.accepted)
+    return np.array(ok), np.array(conf), np.array(acc)
+
+
+def hard(cache: Path) -> None:
+    print("| set | method | pairs | RR | AUROC | successes accepted | failures accepted |")
+    print("|---|---|---|---|---|---|---|")
+    kinds: dict[str, dict] = {}
+    for set_name, seeds in (("calibration (6000-6003)", CALIBRATION_SEEDS), ("held out (6100-6103)", TEST_SEEDS)):
+        pairs = hard_pairs(seeds, cache_dir=cache / "hard")
+        for label, spec in METHODS:
+            ok, conf, acc = _scored(get_method(spec), pairs)
+            c = summarize_confidence(conf, acc, ok)
+            print(f"| {set_name} | {label} | {len(pairs)} | {_pct(ok.mean())} | {c.auroc:.3f} | "
+                  f"{_pct(c.accepted_successes)} ({c.successes}) | {_pct(c.accepted_failures)} ({c.failures}) |")
+            if set_name.startswith("held"):
+                for kind in dict.fromkeys(p.kind for p in pairs):
+                    m = np.array([p.kind == kind for p in pairs])
+                    kinds.setdefault(kind, {})[label] = (m.sum(), ok[m].sum(), acc[m & ok].sum(), acc[m & ~ok].sum())
+    print("\nheld-out set by kind: successes / pairs, accepted successes, accepted failures")
+    print("\n| kind | " + " | ".join(label for label, _ in METHODS) + " |")
+    print("|---|" + "---|" * len(METHODS))
+    for kind, per in kinds.items():
+        cells = [f"{s}/{n}, {a}, {f}" for n, s, a, f in (per[label] for label, _ in METHODS)]
+        print(f"| {kind} | " + " | ".join(cells) + " |")
+
+
+def _drive(cache: Path, seed: int, frames: int) -> Path:
+    out = cache / "drives" / f"s{seed}_{frames}"
+    if not (out / "poses.txt").exists():
+        subprocess.run([sys.executable, "-m", "lidarreg", "simulate", "--sensor", "hdl64", "--frames", str(frames),
+                        "--seed", str(seed), "--out", str(out), "--no-progress"], check=True)
+    return out
+
+
+def far(cache: Path) -> None:
+    from lidarreg.data.datasets import KITTIOdometry
+
+    path = _drive(cache, 6200, 200)
+    ds = KITTIOdometry(path)
+    P = ds.poses
+    cand = [(i, j) for i in range(0, len(ds), 7) for j in range(i + 1, len(ds))
+            if 20.0 <= np.linalg.norm(P[j, :3, 3] - P[i, :3, 3]) <= 40.0]
+    chosen = cand[:: max(1, len(cand) // 15)][:15]
+    print("| pairs (seed 6200) | method | RR | mean RTE / RRE (successes) | accepted (successes, failures) |")
+    print("|---|---|---|---|---|")
+    for label, spec in METHODS:
+        method = get_method(spec)
+        rows = []
+        for i, j in chosen:
+            for s, t in ((i, j), (j, i)):
+                e = estimate(method, ds[s].points, ds[t].points)
+                rte, rre = registration_errors(e.transform, np.linalg.inv(P[t]) @ P[s])
+                rows.append((rte[0], rre[0], e.accepted))
+        rte, rre, acc = (np.array(x) for x in zip(*rows))
+        ok = (rte < 2.0) & (rre < 5.0)
+        print(f"| 20-40 m apart, both orders ({len(rows)}) | {label} | {_pct(ok.mean())} | "
+              f"{rte[ok].mean():.3f} m / {rre[ok].mean():.3f} deg | {acc[ok].sum()}/{ok.sum()}, "
+              f"{acc[~ok].sum()}/{(~ok).sum()} |")
+    data = open_kitti(path)
+    for protocol in ("min-distance:10", "min-distance:20"):
+        for label, spec in METHODS:
+            r = evaluate(data, protocol, get_method(spec))
+            s, c = r.summary, r.confidence
+            print(f"| eval {protocol} ({s.pairs}) | {label} | {_pct(s.rr)} | {s.rte_mean_success:.3f} m / "
+                  f"{s.rre_mean_success:.3f} deg | {c.accepted_successes * c.successes:.0f}/{c.successes}, "
+                  f"{(c.accepted_failures if c.failures else 0) * c.failures:.0f}/{c.failures} |")
+
+
+def example(cache: Path) -> None:
+    path = _drive(cache, 0, 60)
+    data = open_kitti(path)
+    for _, spec in METHODS + (("GICP", "gicp"),):
+        print(evaluate(data, "frame-gap:10", get_method(spec)).format())
+        print()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("tables", nargs="*", default=["hard", "far", "example"], choices=["hard", "far", "example"])
+    ap.add_argument("--cache", type=Path, default=ROOT / ".cache")
+    args = ap.parse_args()
+    warnings.filterwarnings("ignore", message=".*ring index.*")
+    for name in args.tables:
+        print(f"## {name}\n")
+        {"hard": hard, "far": far, "example": example}[name](args.cache)
+        print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

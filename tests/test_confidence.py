@@ -1,0 +1,171 @@
+"""The confidence of a pose (lidarreg.layers.confidence) and its summaries: the true pose scores
+high, wrong and non-overlapping poses low, cropped scans as high as full ones; AUROC by hand;
+every method and the bundled network report one, and the commands show it."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from lidarreg.evaluation.metrics import auroc, summarize_confidence
+from lidarreg.layers.confidence import DEFAULT_THRESHOLD, PoseConfidence
+from tests.test_bev_search import _pair, _rz
+
+
+def _conf(pc, src, tgt, T):
+    ones = lambda x: torch.ones(x.shape[:2], dtype=torch.bool)  # noqa: E731
+    s, t = src[None], tgt[None]
+    return float(pc(s, ones(s), t, ones(t), T[None].float())[0])
+
+
+def _moved(T, dx=0.0, dy=0.0, yaw=0.0):
+    M = torch.eye(4)
+    M[:3, :3] = _rz(yaw)
+    M[0, 3], M[1, 3] = dx, dy
+    return M @ T
+
+
+def test_the_true_pose_scores_high_and_wrong_poses_low():
+    src, tgt, T = _pair(3, 7.0, (-9.5, 1.2))
+    pc = PoseConfidence()
+    true = _conf(pc, src, tgt, T)
+    assert true > 0.7 and pc.accept(torch.tensor([true]))[0]
+    assert _conf(pc, src, tgt, _moved(T, 0.4, -0.3, 0.5)) > 0.6  # within a cell of the truth
+    for wrong in (_moved(T, 6.0), _moved(T, 0.0, -9.0), _moved(T, yaw=90.0), _moved(T, yaw=180.0)):
+        c = _conf(pc, src, tgt, wrong)
+        assert c < DEFAULT_THRESHOLD and c < 0.5 * true
+    # scans that do not overlap at all: nothing to lay onto each other
+    assert _conf(pc, src, tgt, _moved(T, 500.0)) == 0.0
+    bad = T.clone()
+    bad[0, 3] = float("nan")
+    assert _conf(pc, src, tgt, bad) == 0.0
+
+
+def test_a_cropped_scan_scores_as_its_overlap_not_its_size():
+    src, tgt, T = _pair(4, -5.0, (6.0, 2.0))
+    pc = PoseConfidence()
+    full = _conf(pc, src, tgt, T)
+    az = torch.atan2(src[:, 1], src[:, 0])
+    quarter = src[(az > 0) & (az < math.pi / 2)]
+    assert _conf(pc, quarter, tgt, T) > 0.8 * full
+    assert _conf(pc, quarter, tgt, _moved(T, 8.0, 4.0)) < DEFAULT_THRESHOLD
+
+
+def test_few_cells_cannot_score_high_by_chance():
+    # a pole and a wall: two structure cells that the pose lays onto each other exactly
+    pole = torch.tensor([[3.2, -4.6, z] for z in np.linspace(-1.7, 2.0, 20)] +
+                        [[-6.5, 2.5, z] for z in np.linspace(-1.7, 2.0, 20)], dtype=torch.float32)
+    assert _conf(PoseConfidence(), pole, pole, torch.eye(4)) < DEFAULT_THRESHOLD
+    assert _conf(PoseConfidence(prior=0.0), pole, pole, torch.eye(4)) == 1.0
+
+
+def test_bad_input_is_named():
+    src, tgt, T = _pair(3, 0.0, (1.0, 0.0))
+    pc = PoseConfidence()
+    ones = torch.ones(1, src.shape[0], dtype=torch.bool)
+    with pytest.raises(ValueError, match="transform"):
+        pc(src[None], ones, tgt[None], torch.ones(1, tgt.shape[0], dtype=torch.bool), T[:3].float()[None])
+    with pytest.raises(ValueError, match="threshold"):
+        PoseConfidence(threshold=1.5)
+    with pytest.raises(ValueError, match="prior"):
+        PoseConfidence(prior=-1.0)
+
+
+def test_auroc_against_a_hand_case_and_the_pairwise_definition():
+    assert auroc([0.9, 0.8, 0.3, 0.1], [1, 1, 0, 0]) == 1.0
+    assert auroc([0.9, 0.2, 0.3, 0.1], [1, 1, 0, 0]) == 0.75  # 3 of the 4 (success, failure) pairs ordered
+    assert auroc([0.1, 0.2, 0.8, 0.9], [1, 1, 0, 0]) == 0.0
+    assert auroc([0.5, 0.5, 0.5], [1, 0, 0]) == 0.5  # ties count half
+    assert math.isnan(auroc([0.5, 0.6], [1, 1]))
+    rng = np.random.default_rng(0)
+    s = rng.integers(0, 10, 60) / 10.0  # many ties
+    y = rng.random(60) < 0.4
+    pos, neg = s[y], s[~y]
+    pairwise = ((pos[:, None] > neg[None]).sum() + 0.5 * (pos[:, None] == neg[None]).sum()) / (len(pos) * len(neg))
+    assert auroc(s, y) == pytest.approx(pairwise, abs=1e-12)
+    with pytest.raises(ValueError, match="same length"):
+        auroc([0.1, 0.2], [True])
+
+
+def test_confidence_summary_counts():
+    c = summarize_confidence([0.9, 0.8, 0.2, 0.6, 0.1], [True, True, False, True, False], [True, True, True, False, False])
+    assert (c.successes, c.failures) == (3, 2)
+    assert c.accepted == pytest.approx(0.6) and c.accepted_successes == pytest.approx(2 / 3)
+    assert c.accepted_failures == pytest.approx(0.5) and c.auroc == pytest.approx(5 / 6)
+    assert "AUROC 0.833" in c.format() and c.to_dict()["failures"] == 2
+
+
+# --------------------------------------------------------------------- methods and commands
+@pytest.fixture(scope="module")
+def hdl64_pair():
+    """A simulated HDL-64 pair 10 frames apart (seed 1000, the demo's drive) and the truth."""
+    from lidarreg.sim import Simulator
+
+    frames = Simulator("hdl64", seed=1000).sequence(11)
+    (src, Ps), (tgt, Pt) = frames[0], frames[10]
+    return src, tgt, np.linalg.inv(Pt) @ Ps
+
+
+def _far_away(points: np.ndarray) -> np.ndarray:
+    out = points.copy()
+    out[:, 0] += 400.0  # the same scan, 400 m away: nothing overlaps
+    return out
+
+
+def test_the_bundled_network_reports_a_confidence_in_inference(hdl64_pair):
+    import recipes
+
+    src, tgt, _ = hdl64_pair
+    net = recipes.load_pretrained()
+    with torch.no_grad():
+        out = net([torch.from_numpy(src[:, :3])] * 2, [torch.from_numpy(tgt[:, :3]), torch.from_numpy(_far_away(tgt)[:, :3])])
+    assert out.confidence.shape == (2,) and out.accepted.dtype == torch.bool
+    assert out.confidence[0] > DEFAULT_THRESHOLD + 0.1 and out.accepted[0]
+    assert out.confidence[1] < 0.1 and not out.accepted[1]
+    net.train()
+    assert net([torch.from_numpy(src[:, :3])], [torch.from_numpy(tgt[:, :3])]).confidence is None
+
+
+@pytest.mark.slow
+def test_every_method_gives_a_confidence(hdl64_pair):
+    from lidarreg.evaluation.baselines import estimate, make_baseline
+    from lidarreg.evaluation.harness import get_method
+
+    src, tgt, gt = hdl64_pair
+    for method in (make_baseline("gicp-multiscale"), get_method("pretrained"), get_method("bev-search"),
+                   get_method("pretrained", refine="gicp")):
+        e = estimate(method, src, tgt)
+        assert e.accepted and DEFAULT_THRESHOLD + 0.1 < e.confidence <= 1.0, method.name
+        far = estimate(method, src, _far_away(tgt))
+        assert not far.accepted and far.confidence < DEFAULT_THRESHOLD, method.name
+    # GICP from the identity does not reach a pair 10 m apart, and its confidence says so
+    e = estimate(make_baseline("gicp"), src, tgt)
+    assert np.linalg.norm(e.transform[:3, 3] - gt[:3, 3]) > 2.0 and not e.accepted
+
+
+def test_register_json_says_what_it_did_and_warns_when_not_accepted(tmp_path, hdl64_pair):
+    from typer.testing import CliRunner
+
+    from lidarreg.cli import app
+    from lidarreg.io import write_points
+
+    src, tgt, _ = hdl64_pair
+    a, b, c = tmp_path / "a.bin", tmp_path / "b.bin", tmp_path / "c.bin"
+    write_points(a, src)
+    write_points(b, tgt)
+    write_points(c, _far_away(tgt))
+    runner = CliRunner()
+    res = runner.invoke(app, ["register", str(a), str(b), "--json"])
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.stdout[res.stdout.index("{"):])
+    assert data["accepted"] is True and DEFAULT_THRESHOLD + 0.1 < data["confidence"] <= 1.0
+    assert data["model"] == "regformer_pp_kitti_bev" and data["sensor"] == "hdl64" and data["output_level"] == 3
+    assert data["warnings"] == []
+    res = runner.invoke(app, ["register", str(a), str(c)])
+    assert res.exit_code == 0
+    assert "warning: the pose is not accepted" in res.stderr and "NOT accepted" in res.stdout
+    assert "sensor hdl64" in res.stdout
