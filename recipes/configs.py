@@ -111,6 +111,10 @@ class RegFormerConfig:
     refine_windows: tuple[tuple[int, int], ...] = ((11, 41), (7, 25), (5, 15))
     refine_k_target: tuple[int, ...] = (10, 6, 6)
     refine_detach_pose: bool = False
+    refine_residual: str = "regression"
+    """How each refinement level reads its residual pose: ``regression`` (the paper's pose
+    head) or ``procrustes`` (a weighted Procrustes solve on the cost volume's soft
+    correspondences; ``PWCPoseRefiner(residual=...)``, docs/refinement.md)."""
     refine_start_noise: tuple[float, float] = (0.0, 0.0)
     """Training only: the refiner starts from the coarse pose moved by a random offset of up to
     this many metres (x, y; a quarter of it in z) and degrees (yaw; a third of it in roll and
@@ -144,6 +148,8 @@ class RegFormerConfig:
             raise ValueError(f"loss_alpha needs one weight per level (4), got {self.loss_alpha}")
         if self.pose_head not in ("regression", "procrustes"):
             raise ValueError(f"pose_head must be 'regression' or 'procrustes', got {self.pose_head!r}")
+        if self.refine_residual not in ("regression", "procrustes"):
+            raise ValueError(f"refine_residual must be 'regression' or 'procrustes', got {self.refine_residual!r}")
         if self.coarse_pose not in ("head", "bev_search"):
             raise ValueError(f"coarse_pose must be 'head' or 'bev_search', got {self.coarse_pose!r}")
         if len(self.refine_start_noise) != 2 or min(self.refine_start_noise) < 0:

@@ -60,6 +60,8 @@ def _variant(name: str, base, description: str, paper_ref: str, **changes) -> No
 
 _KABSCH = "not in the paper: initial pose by weighted Procrustes (docs/procrustes.md)"
 _BEV = "not in the paper: coarse yaw and translation by BEV structure search (docs/bev_search.md)"
+_BEV_MATCH = ("not in the paper: coarse pose by BEV structure search (docs/bev_search.md), refined by weighted "
+              "Procrustes on the cost volumes' learned correspondences (docs/refinement.md)")
 
 #: the networks with a coarse pose that is not the paper's:
 #: (name, base, description, reference, config changes)
@@ -72,6 +74,9 @@ VARIANTS = [
      "RegFormer++ for nuScenes, initial pose by weighted Procrustes", _KABSCH, dict(pose_head="procrustes")),
     ("regformer_pp_kitti_bev", regformer_pp_kitti,
      "RegFormer++ for KITTI, coarse yaw and translation by BEV structure search", _BEV, dict(coarse_pose="bev_search")),
+    ("regformer_pp_kitti_bev_procrustes", regformer_pp_kitti,
+     "RegFormer++ for KITTI, coarse pose by BEV structure search, refined by learned correspondences", _BEV_MATCH,
+     dict(coarse_pose="bev_search", refine_residual="procrustes")),
     ("regformer_kitti_bev", regformer_kitti,
      "RegFormer for KITTI, coarse yaw and translation by BEV structure search", _BEV, dict(coarse_pose="bev_search")),
     ("regformer_pp_nuscenes_bev", regformer_pp_nuscenes,

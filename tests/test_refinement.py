@@ -73,8 +73,11 @@ def random_feat(channels, seed):
 SMALL_STEPS = [(1, 1), (2, 2), (4, 4), (4, 8)]  # 8x64 -> 8x64, 4x32, 2x16, 2x8
 
 
-def small_pair(B=2, dtype=torch.float32, channels=(6, 8, 10, 12), seed=0, pose=None):
-    """A small synthetic source / target pyramid pair (8x64 scans), target = pose(source)."""
+def small_pair(B=2, dtype=torch.float32, channels=(6, 8, 10, 12), seed=0, pose=None, steps=None):
+    """A small synthetic source / target pyramid pair (8x64 scans), target = pose(source).
+
+    ``steps``: the (row, column) strides of levels 0..3 (default ``SMALL_STEPS``)."""
+    steps = SMALL_STEPS if steps is None else steps
     g = torch.Generator().manual_seed(seed)
     xyz_t, mask_t, elev = centre_grid(B, 8, 64, 2.0, -24.8, g)
     if pose is None:
@@ -88,9 +91,9 @@ def small_pair(B=2, dtype=torch.float32, channels=(6, 8, 10, 12), seed=0, pose=N
     re = proj.row_elevation.to(dtype)
     re_t = elev.to(dtype).expand(B, -1).clone()
     ch = channels[:3]
-    src = stride_pyramid(proj.xyz.to(dtype), proj.mask, random_feat(ch, seed + 1), re, SMALL_STEPS[:3])
-    tgt = stride_pyramid(xyz_t.to(dtype), mask_t, random_feat(ch, seed + 2), re_t, SMALL_STEPS[:3])
-    sh, sw = SMALL_STEPS[3]
+    src = stride_pyramid(proj.xyz.to(dtype), proj.mask, random_feat(ch, seed + 1), re, steps[:3])
+    tgt = stride_pyramid(xyz_t.to(dtype), mask_t, random_feat(ch, seed + 2), re_t, steps[:3])
+    sh, sw = steps[3]
     x3, m3 = proj.xyz.to(dtype)[:, ::sh, ::sw], proj.mask[:, ::sh, ::sw]
     g3 = torch.Generator().manual_seed(seed + 3)
     me3 = torch.randn(*x3.shape[:3], channels[3], generator=g3, dtype=dtype) * m3[..., None]
@@ -107,12 +110,16 @@ def small_refiner(channels=(6, 8, 10, 12), **kw):
 
 
 def randomise_heads(refiner, seed=5):
-    """FC weights of a trained size: the residual poses then depend on the inputs."""
+    """FC weights of a trained size: the residual poses then depend on the inputs (for the
+    Procrustes residual: random confidences and match logits)."""
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
-        for head in refiner.head:
-            for fc in (head.fc_q, head.fc_t):
-                fc.weight.copy_(0.3 * torch.randn(fc.weight.shape, generator=g, dtype=fc.weight.dtype))
+        if refiner.residual == "procrustes":
+            layers = [h.confidence for h in refiner.head] + [c.match_logit for c in refiner.cost]
+        else:
+            layers = [fc for head in refiner.head for fc in (head.fc_q, head.fc_t)]
+        for fc in layers:
+            fc.weight.copy_(0.3 * torch.randn(fc.weight.shape, generator=g, dtype=fc.weight.dtype))
 
 
 # ------------------------------------------------------------------ naive implementations
@@ -469,10 +476,11 @@ def garbage_copy(level: PyramidLevel, gen, nan: bool) -> PyramidLevel:
     return PyramidLevel(xyz, feat, level.mask, level.row_elevation)
 
 
+@pytest.mark.parametrize("residual", ["regression", "procrustes"])
 @pytest.mark.parametrize("nan", [False, True])
-def test_refiner_ignores_invalid_pixels(nan):
+def test_refiner_ignores_invalid_pixels(nan, residual):
     src, tgt, coarse, (q, t) = small_pair()
-    refiner = small_refiner()
+    refiner = small_refiner(residual=residual)
     randomise_heads(refiner)
     q3, t3 = q.expand(2, 4), t.expand(2, 3)
     logits = torch.randn(*coarse.feat.shape) * coarse.mask[..., None]
@@ -498,6 +506,98 @@ def test_refiner_ignores_invalid_pixels(nan):
     for lv in src2 + tgt2 + [coarse2]:
         assert torch.isfinite(lv.feat.grad).all()
         assert float(lv.feat.grad[~lv.mask].abs().max()) == 0.0
+
+
+# ------------------------------------------------------------ the Procrustes residual
+FULL_STEPS = [(1, 1)] * 4  # every level at full resolution: every target point is a candidate
+
+
+def offset_pose(q, t, metres, degrees):
+    """(q, t) followed by a small motion: a rotation of ``degrees`` about a tilted axis and a
+    translation of ``metres``."""
+    dq = axis_angle([0.2, -0.1, 1.0], degrees, q.dtype)
+    dt = torch.tensor([0.8, -0.6, 0.0], dtype=q.dtype) * metres
+    T = se3_from_qt(dq, dt) @ se3_from_qt(q, t)
+    from lidarreg.geometry import se3_to_qt
+
+    return se3_to_qt(T)
+
+
+def test_procrustes_residual_recovers_the_true_pose_from_exact_matches():
+    """Target = pose(source). Started a few centimetres and a tenth of a degree off (less than
+    the points' spacing), sharp matches find every warped point's own target point, and the
+    Procrustes residual of level 2 lands on the true pose; levels 1 and 0 keep it."""
+    src, tgt, coarse, (q, t) = small_pair(dtype=torch.float64, steps=FULL_STEPS)
+    refiner = small_refiner(residual="procrustes").double()
+    with torch.no_grad():
+        for cv, head in zip(refiner.cost, refiner.head):
+            cv.log_beta.fill_(math.log(1e6))  # per m^2: one-hot on the nearest target point
+            head.log_prior.fill_(-40.0)  # no pull towards the identity rotation
+    q0, t0 = offset_pose(q, t, 0.03, 0.1)
+    T = se3_from_qt(q, t)
+    T0 = se3_from_qt(q0, t0)
+    assert float((T0[:3, 3] - T[:3, 3]).norm()) > 0.02
+    with torch.no_grad():
+        poses, _ = refiner(src, tgt, coarse, q0.expand(2, 4), t0.expand(2, 3))
+    for lv in (2, 1, 0):
+        torch.testing.assert_close(se3_from_qt(*poses[lv]), T.expand(2, 4, 4), rtol=0, atol=1e-7)
+    # the regression residual, untrained, keeps the offset start
+    reg = small_refiner().double()
+    with torch.no_grad():
+        poses_r, _ = reg(src, tgt, coarse, q0.expand(2, 4), t0.expand(2, 3))
+    assert float((se3_from_qt(*poses_r[0])[:, :3, 3] - T[:3, 3]).norm(dim=-1).min()) > 0.02
+
+
+def test_cost_volume_matches_are_soft_nearest_neighbours():
+    """With zero match logits the correspondence is ``Σ_k softmax_k(-beta d^2) q_k`` over the
+    point-to-patch neighbours: the nearest one for a large beta, their mean for a tiny one."""
+    src, tgt, _, (q, t) = small_pair(dtype=torch.float64, steps=FULL_STEPS)
+    q0, t0 = offset_pose(q, t, 0.4, 1.0)
+    refiner = small_refiner(residual="procrustes").double()
+    lvl_s, lvl_t = src[0], tgt[0]
+    B, h, w, _ = lvl_s.xyz.shape
+    warped = refiner.warp(lvl_s.xyz, lvl_s.mask, q0.expand(B, 4), t0.expand(B, 3))
+    pixels = lidarreg.reproject(warped.reshape(B, -1, 3), lvl_t.row_elevation, w).reshape(B, h, w, 2)
+    cv = refiner.cost[0]
+    idx, d2 = cv.target_neighbours(lvl_s, lvl_t, warped, pixels)
+    flat_t = lvl_t.xyz.reshape(B, -1, 3)
+    nbr = torch.stack([flat_t[b][idx[b].clamp(min=0)] for b in range(B)])  # (B, h, w, k, 3)
+    ok = idx >= 0
+    for beta in (1e8, 1e-12):
+        with torch.no_grad():
+            cv.log_beta.fill_(math.log(beta))
+            out = cv(lvl_s, lvl_t, warped, pixels)
+        has = ok.any(-1)
+        assert torch.equal(out.has_match, has & lvl_s.mask)
+        if beta > 1:
+            expect = nbr[..., 0, :]
+        else:
+            expect = (nbr * ok[..., None]).sum(-2) / ok.sum(-1, keepdim=True).clamp(min=1)
+        torch.testing.assert_close(out.corr[has], expect[has], rtol=1e-9, atol=1e-8)
+        assert float(out.corr[~has].abs().max()) == 0.0
+        assert out.cost.shape == (B, h, w, cv.out_channels)
+
+
+def test_procrustes_residual_with_own_points_as_matches_keeps_the_start():
+    """A cost volume that matches every point to itself carries no motion: every level keeps the start."""
+    from lidarreg.layers.cost_volume import CostVolumeOutput
+
+    src, tgt, coarse, (q, t) = small_pair()
+    refiner = small_refiner(residual="procrustes")
+    randomise_heads(refiner)
+    for cv in refiner.cost:
+        cv.register_forward_hook(lambda m, args, out: CostVolumeOutput(out.cost, args[2] * out.has_match[..., None],
+                                                                       out.has_match))
+    q0, t0 = offset_pose(q, t, 0.5, 2.0)
+    with torch.no_grad():
+        poses, _ = refiner(src, tgt, coarse, q0.expand(2, 4), t0.expand(2, 3))
+    for qq, tt in poses[:3]:
+        torch.testing.assert_close(se3_from_qt(qq, tt), se3_from_qt(q0, t0).expand(2, 4, 4), rtol=0, atol=1e-4)
+
+
+def test_refiner_residual_must_be_known():
+    with pytest.raises(ValueError, match="residual"):
+        small_refiner(residual="icp")
 
 
 def test_refiner_row_elevation_fallback():

@@ -26,7 +26,9 @@ Table 11 (a) is ``BijectiveAssociation(use_cross_attention=False)`` and (b) is
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -41,7 +43,7 @@ from .helpers import (ValidRows, flatten_image, make_mlp, masked_knn, masked_sof
                       zero_invalid)
 from .pyramid import PyramidLevel
 
-__all__ = ["POSITION_CHANNELS", "AttentiveCostVolume", "FlowEmbedding3DFlow", "PWCLOCostVolume", "position_encoding"]
+__all__ = ["POSITION_CHANNELS", "AttentiveCostVolume", "CostVolumeOutput", "FlowEmbedding3DFlow", "PWCLOCostVolume", "position_encoding"]
 
 #: channels of the position encoding ``[p_i, p_k, p_k - p_i, |p_k - p_i|]`` (PWCLO-Net)
 POSITION_CHANNELS = 10
@@ -70,6 +72,21 @@ def _safe_norm(diff: Tensor) -> Tensor:
 # --------------------------------------------------------------------------- #
 # the refiner's cost volume
 # --------------------------------------------------------------------------- #
+class CostVolumeOutput(NamedTuple):
+    """What :class:`AttentiveCostVolume` returns with ``matches=True``.
+
+    Attributes:
+        cost: (B, h, w, C) the cost volume, zero at invalid source pixels.
+        corr: (B, h, w, 3) the soft correspondence of every source point in the target
+            frame, zero where ``has_match`` is False.
+        has_match: (B, h, w) bool: valid source pixels with at least one target neighbour.
+    """
+
+    cost: Tensor
+    corr: Tensor
+    has_match: Tensor
+
+
 class AttentiveCostVolume(nn.Module):
     """Attentive cost volume between warped source points and a target level image.
 
@@ -110,6 +127,13 @@ class AttentiveCostVolume(nn.Module):
         mlp2: widths of the attention MLPs; must end with ``mlp1[-1]``.
         target_channels: feature channels of the target if they differ (default
             ``in_channels``).
+        matches: also return a soft correspondence of every source point (for
+            correspondence-based pose residuals, :class:`lidarreg.ProcrustesPoseHead`): one
+            scalar match logit per target neighbour, ``s_ik = softmax_k(w · h_ik + b -
+            beta |q_k - p_i|^2)`` with a learned ``beta = exp(log_beta)`` (initially
+            ``match_beta`` per m^2) and ``w``, ``b`` starting at 0, so that an untrained match
+            is a distance-weighted mean of the nearest target points; ``y_i = Σ_k s_ik q_k``.
+        match_beta: the initial ``beta`` (per m^2).
         wrap: wrap windows around the azimuth seam (360-degree scans).
         backend: backend of :func:`lidarreg_ops.window_select_k`.
 
@@ -119,7 +143,10 @@ class AttentiveCostVolume(nn.Module):
         warped_xyz: (B, h, w, 3) source points in the target frame.
         pixels: (B, h, w, 2) int64 (row, col) of the warped points in the target image,
             (-1, -1) for points that cannot be re-projected (they find nothing).
-        Returns (B, h, w, ``mlp1[-1]``), zero at invalid source pixels.
+        Returns (B, h, w, ``mlp1[-1]``), zero at invalid source pixels. With
+        ``matches=True``: :class:`CostVolumeOutput` ``(cost, corr (B, h, w, 3) the soft
+        correspondences y_i in the target frame, has_match (B, h, w) bool)``; ``corr`` is 0
+        where ``has_match`` is False (invalid sources, or no target neighbour).
     """
 
     def __init__(
@@ -134,6 +161,8 @@ class AttentiveCostVolume(nn.Module):
         mlp2: Sequence[int] = (128, 64),
         *,
         target_channels: int | None = None,
+        matches: bool = False,
+        match_beta: float = 2.0,
         wrap: bool = True,
         backend: str | None = None,
         negative_slope: float = 0.1,
@@ -141,6 +170,8 @@ class AttentiveCostVolume(nn.Module):
         super().__init__()
         if not isinstance(in_channels, int) or isinstance(in_channels, bool) or in_channels < 0:
             raise ValueError(f"in_channels must be an int >= 0, got {in_channels!r}")
+        if not (isinstance(match_beta, (int, float)) and not isinstance(match_beta, bool) and match_beta > 0):
+            raise ValueError(f"match_beta must be a positive number (per m^2), got {match_beta!r}")
         tc = in_channels if target_channels is None else target_channels
         if not isinstance(tc, int) or isinstance(tc, bool) or tc < 0:
             raise ValueError(f"target_channels must be an int >= 0 or None, got {target_channels!r}")
@@ -163,11 +194,18 @@ class AttentiveCostVolume(nn.Module):
         self.attn_a = make_mlp(2 * c, m2, last_activation=False, **act)
         self.enc_b = make_mlp(POSITION_CHANNELS, (c,), **act)
         self.attn_b = make_mlp(c + in_channels + c, m2, last_activation=False, **act)
+        self.matches = bool(matches)
+        if self.matches:
+            self.match_logit = nn.Linear(c, 1)
+            self.log_beta = nn.Parameter(torch.tensor(math.log(float(match_beta))))
+            with torch.no_grad():  # an untrained match: the distance-weighted nearest points
+                self.match_logit.weight.zero_()
+                self.match_logit.bias.zero_()
 
     def extra_repr(self) -> str:
         return (f"in_channels={self.in_channels}, kernel_target={self.kernel_target}, k_target={self.k_target}, "
                 f"kernel_source={self.kernel_source}, k_source={self.k_source}, "
-                f"max_dist_source={self.max_dist_source}")
+                f"max_dist_source={self.max_dist_source}, matches={self.matches}")
 
     def _check(self, source: PyramidLevel, target: PyramidLevel, warped_xyz: Tensor, pixels: Tensor) -> None:
         if not isinstance(source, PyramidLevel):
@@ -237,6 +275,12 @@ class AttentiveCostVolume(nn.Module):
         hk = self.mlp1(torch.cat([e, fi, gk], -1))  # (n, kt, C)
         a = masked_softmax(self.attn_a(torch.cat([self.enc_a(e), hk], -1)), (idx_t >= 0).unsqueeze(-1), dim=-2)
         cost = rows.scatter((a * hk).sum(-2))  # (B, h, w, C)
+        if self.matches:  # y_i = Σ_k softmax_k(w · h_ik + b - beta d_ik^2) q_k
+            nb = idx_t >= 0  # (n, kt)
+            d2 = e[..., 9] ** 2
+            s = masked_softmax(self.match_logit(hk).squeeze(-1) - self.log_beta.exp() * d2, nb, dim=-1)
+            corr = rows.scatter((s.unsqueeze(-1) * qk).sum(-2))  # (B, h, w, 3)
+            has_match = rows.scatter(nb.any(-1, keepdim=True).to(corr.dtype)).squeeze(-1) > 0
 
         # (b) patch-to-patch: aggregate the costs of the source neighbours
         xs = zero_invalid(source.xyz, valid)
@@ -250,7 +294,10 @@ class AttentiveCostVolume(nn.Module):
         e = position_encoding(pw_v.unsqueeze(-2), pj)
         fi = fs_v.unsqueeze(-2).expand(*idx_s.shape, fs_v.shape[-1])
         b = masked_softmax(self.attn_b(torch.cat([self.enc_b(e), fi, cj], -1)), (idx_s >= 0).unsqueeze(-1), dim=-2)
-        return rows.scatter((b * cj).sum(-2))
+        out = rows.scatter((b * cj).sum(-2))
+        if self.matches:
+            return CostVolumeOutput(out, corr, has_match)
+        return out
 
 
 # --------------------------------------------------------------------------- #

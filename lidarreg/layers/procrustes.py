@@ -163,7 +163,8 @@ class ProcrustesPoseHead(nn.Module):
     uses its logits as the embedding mask, as it does for the regression head):
 
     * ``logits = MLP(ME ⊕ F)`` (as Eq. 13, one logit per embedding channel);
-    * the confidence of point ``i``: ``c_i = softmax_i(FC(logits_i)) · m_i``, with ``m_i``
+    * the confidence of point ``i``: ``c_i = softmax_i(FC(LN(logits_i))) · m_i`` (``LN``: a layer
+      norm without parameters, so that FC's steps do not scale with the logits), with ``m_i``
       the mass of its soft match (0 for invalid points), renormalised;
     * ``R, t = weighted_procrustes(x, y, c, prior=exp(log_prior))``, ``q = quat(R)``: a learned
       pull towards the identity rotation (initially 1 m^2) keeps the pose of uninformative
@@ -223,7 +224,10 @@ class ProcrustesPoseHead(nn.Module):
                                  f"{None if feat is None else tuple(feat.shape)}")
             x = torch.cat([x, torch.where(valid, feat, zero)], -1)
         logits = torch.where(valid, self.logit_mlp(x), zero)
-        conf = masked_softmax(self.confidence(logits).squeeze(-1).float(), mask, dim=1)
+        # the confidence reads the logits normalised per point: its step sizes do not depend on
+        # their scale (logits of a head trained for regression reach tens)
+        normed = nn.functional.layer_norm(logits, (self.me_channels,))
+        conf = masked_softmax(self.confidence(normed).squeeze(-1).float(), mask, dim=1)
         if mass is not None:
             conf = conf * mass.to(conf.dtype).clamp_min(0)
         R, t = weighted_procrustes(src_xyz.float(), corr.float(), torch.where(mask, conf, 0.0),

@@ -36,10 +36,12 @@ from .checks import check_distance, check_positive_int, check_tensor, check_widt
 from .cost_volume import AttentiveCostVolume
 from .helpers import ValidRows, flatten_pixels, make_mlp, pixel_grid, thin_linear, zero_invalid
 from .pose import PoseHead
+from .procrustes import ProcrustesPoseHead
 from .projection import reproject
 from .pyramid import PyramidLevel
 
 __all__ = [
+    "RESIDUALS",
     "PWCPoseRefiner",
     "RefinerOutput",
     "SetUpConv",
@@ -66,6 +68,10 @@ def estimate_row_elevation(xyz: Tensor, mask: Tensor) -> Tensor:
     ok = mask & torch.isfinite(elev) & (x[..., :2] != 0).any(-1)
     elev = torch.where(ok, elev, torch.full_like(elev, float("nan")))
     return torch.nanmedian(elev, dim=-1).values
+
+
+#: the ways a refinement level reads its residual pose (``PWCPoseRefiner(residual=...)``)
+RESIDUALS = ("regression", "procrustes")
 
 
 # ---------------------------------------------------------------------------- containers
@@ -296,6 +302,13 @@ class PWCPoseRefiner(nn.Module):
             (through the warp and the composition). Default False, as PWCLO-Net and the
             RegFormer code: every level is supervised anyway, and the finer levels' losses
             also train the coarser estimates.
+        residual: how a level reads its residual pose. ``"regression"`` (the paper, Eq.
+            13-15): a :class:`lidarreg.PoseHead` regresses ``(Δq, Δt)`` from the pooled
+            ``ME_l``. ``"procrustes"``: the cost volume also gives every warped source point a
+            soft correspondence among its target neighbours (``AttentiveCostVolume(matches=
+            True)``), and a :class:`lidarreg.ProcrustesPoseHead` solves the weighted
+            Procrustes problem between them, with confidences from ``ME_l`` (not in the
+            paper; ``docs/refinement.md``).
         wrap: wrap windows around the azimuth seam.
         backend: backend of :func:`lidarreg_ops.window_select_k`.
 
@@ -338,10 +351,14 @@ class PWCPoseRefiner(nn.Module):
         strides=None,
         embedding_mask: bool = True,
         detach_pose: bool = False,
+        residual: str = "regression",
         wrap: bool = True,
         backend: str | None = None,
     ) -> None:
         super().__init__()
+        if residual not in RESIDUALS:
+            raise ValueError(f"residual must be one of {', '.join(map(repr, RESIDUALS))}, got {residual!r}")
+        self.residual = residual
         try:
             ch = tuple(int(c) for c in channels)
         except (TypeError, ValueError):
@@ -381,7 +398,7 @@ class PWCPoseRefiner(nn.Module):
             coarse_c = ch[3] if lv == 2 else E
             cv = AttentiveCostVolume(c, self.windows_target[lv], self.k_target[lv], self.window_source[lv],
                                      self.k_source[lv], self.max_dist_source[lv], cost_mlp1, cost_mlp2,
-                                     wrap=wrap, backend=backend)
+                                     matches=residual == "procrustes", wrap=wrap, backend=backend)
             up_args = dict(kernel=self.upconv_window[lv], k=self.upconv_k[lv], max_dist=self.upconv_max_dist[lv],
                            mlp=upconv_mlp, mlp2=upconv_mlp2, stride=self.strides[lv], wrap=wrap, backend=backend)
             up = SetUpConv(coarse_c, c, **up_args)
@@ -393,7 +410,10 @@ class PWCPoseRefiner(nn.Module):
                 mup = SetUpConv(coarse_c, c, **up_args)
                 self.mask_upconv.append(mup)
                 head_feat += mup.out_channels
-            self.head.append(PoseHead(E, head_feat, head_mlp, fc_hidden=head_fc_hidden, dropout=head_dropout))
+            if residual == "procrustes":
+                self.head.append(ProcrustesPoseHead(E, head_feat, head_mlp))
+            else:
+                self.head.append(PoseHead(E, head_feat, head_mlp, fc_hidden=head_fc_hidden, dropout=head_dropout))
 
     # ------------------------------------------------------------------ checks
     def _check_inputs(self, source, target, coarse, q3, t3, coarse_logits) -> None:
@@ -491,6 +511,8 @@ class PWCPoseRefiner(nn.Module):
             pixels = reproject(flatten_pixels(warped), row_elev, tgt.shape[1]).reshape(B, h, w, 2)
             # 3. attentive cost volume
             cv = self.cost[lv](src, tgt, warped, pixels)
+            if self.residual == "procrustes":
+                cv, corr, has_match = cv
             # 4. set upconv of the coarser embedding (source frame); the mask upconv searches
             # the same neighbourhoods
             nbrs = self.upconv[lv].neighbours(prev.xyz, prev.mask, src.xyz, src.mask)
@@ -504,7 +526,13 @@ class PWCPoseRefiner(nn.Module):
                 mup = self.mask_upconv[lv](prev.xyz, prev_logits, prev.mask, src.xyz, src.feat, src.mask,
                                            neighbours=nbrs)
                 head_feat = torch.cat([fs, mup], -1)
-            dq, dt, logits = self.head[lv](me, head_feat, src.mask, return_logits=True)
+            if self.residual == "procrustes":  # Δ maps the warped points onto their matches
+                dq, dt, logits = self.head[lv](flatten_pixels(me), flatten_pixels(head_feat), src.mask.flatten(1),
+                                               flatten_pixels(warped), flatten_pixels(corr),
+                                               has_match.flatten(1).to(warped.dtype), return_logits=True)
+                logits = logits.reshape(me.shape)
+            else:
+                dq, dt, logits = self.head[lv](me, head_feat, src.mask, return_logits=True)
             q, t = compose_qt(dq, dt, q, t)
             poses[lv] = (q, t)
             embeddings[lv] = me

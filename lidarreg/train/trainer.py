@@ -36,7 +36,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -181,12 +181,47 @@ def _set_rng_state(state: dict[str, Any]) -> None:
 
 
 # ------------------------------------------------------------------------ the module
-class _LossModule(nn.Module):
-    """What DDP wraps: the model and its loss, tensors out."""
+def freeze_except(model: nn.Module, names: Sequence[str]) -> list[nn.Module]:
+    """Freeze every parameter of ``model`` outside the modules ``names`` (``optim.train_only``).
 
-    def __init__(self, model: nn.Module) -> None:
+    Returns the largest submodules left without a trainable parameter (they are to run in
+    eval mode); nothing when ``names`` is empty. Raises :class:`ConfigError` for a name that
+    matches no parameter.
+    """
+    if not names:
+        return []
+    params = dict(model.named_parameters())
+    under = lambda n, prefix: n == prefix or n.startswith(prefix + ".")  # noqa: E731
+    for prefix in names:
+        if not any(under(n, prefix) for n in params):
+            tops = sorted({n.split(".")[0] for n in params})
+            raise ConfigError(f"optim.train_only: {prefix!r} names no parameters of the model; "
+                              f"its modules are {', '.join(tops)}")
+    for n, p in params.items():
+        p.requires_grad_(any(under(n, prefix) for prefix in names))
+
+    frozen: list[nn.Module] = []
+
+    def visit(module: nn.Module) -> None:
+        own = list(module.parameters())
+        if own and not any(p.requires_grad for p in own):
+            frozen.append(module)
+            return
+        for child in module.children():
+            visit(child)
+
+    visit(model)
+    return frozen
+
+
+class _LossModule(nn.Module):
+    """What DDP wraps: the model and its loss, tensors out. ``frozen`` modules (of
+    ``optim.train_only``) run in eval mode whenever the model trains."""
+
+    def __init__(self, model: nn.Module, frozen: Sequence[nn.Module] = ()) -> None:
         super().__init__()
         self.model = model
+        self._frozen = list(frozen)
 
     def forward(self, source: list[Tensor], target: list[Tensor], T: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """(total loss, the loss's parts: [trans l0, rot l0, level 0..3] or empty, (B, 4, 4) output transform).
@@ -194,6 +229,8 @@ class _LossModule(nn.Module):
         The parts are those of a :class:`lidarreg.RegistrationLossOutput` (or any loss object with
         ``trans``, ``rot`` and ``level``); a model whose loss is a plain tensor has none.
         """
+        for m in self._frozen:
+            m.train(False)
         out = self.model(source, target)
         loss = self.model.loss(out, T)
         total = loss_total(loss)
@@ -300,7 +337,8 @@ class Trainer:
                                   f"{str(exc).splitlines()[0]}") from None
         self.model.to(self.device).train()
         self.schedule_start = self._schedule_start()
-        self.module: nn.Module = _LossModule(self.model)
+        frozen = freeze_except(self.model, config.optim.train_only)
+        self.module: nn.Module = _LossModule(self.model, frozen)
         if self.world_size > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
@@ -309,7 +347,7 @@ class Trainer:
 
         # optimisation
         o = config.optim
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=o.lr, betas=o.betas, eps=o.eps,
+        self.optimizer = torch.optim.Adam([p for p in self.model.parameters() if p.requires_grad], lr=o.lr, betas=o.betas, eps=o.eps,
                                           weight_decay=o.weight_decay)
         start = self.schedule_start
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
