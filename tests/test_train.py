@@ -801,3 +801,23 @@ def test_resume_accepts_fields_the_network_gained_and_names_changed_ones(tmp_pat
     save_checkpoint({**state, "model_kwargs": json.dumps(other)}, result.checkpoint)
     with pytest.raises(ConfigError, match="output_level: 2 -> 0"):
         Trainer(cfg, resume=True, progress=False)
+
+
+def test_train_only_trains_the_named_part_over_a_frozen_rest(tmp_path):
+    """optim.train_only = [refiner]: the refiner's weights move, every other weight stays bit for
+    bit, the frozen parts run in eval mode, and a name of no module is an error that lists them."""
+    cfg = tiny(tmp_path / "run", optim={"train_only": ["refiner"]}, schedule={"steps": 2},
+               model={**TINY["model"], "overrides": {**TINY["model"]["overrides"], "drop_path": 0.2}})
+    trainer = Trainer(cfg, progress=False)
+    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    seen = []
+    trainer.model.backbone.register_forward_pre_hook(lambda m, a: seen.append(m.training))
+    trainer.fit()
+    after = trainer.model.state_dict()
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    assert moved and all(k.startswith("refiner.") for k in moved), sorted(moved)[:5]
+    assert any(k.startswith("refiner.head.0") for k in moved)
+    assert seen and not any(seen)  # the frozen backbone ran in eval mode (no stochastic depth)
+    assert all(p.requires_grad == n.startswith("refiner.") for n, p in trainer.model.named_parameters())
+    with pytest.raises(ConfigError, match=r"optim.train_only: 'refiners' names no parameters.*backbone"):
+        Trainer(tiny(tmp_path / "bad", optim={"train_only": ["refiners"]}), progress=False)
