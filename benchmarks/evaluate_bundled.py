@@ -108,6 +108,8 @@ def simulator_pairs(seeds, frames, gap):
 
 
 def kitti_pairs():
+    """The 30 ordered pairs of the six real KITTI frames 1-5 frames apart (both orders), with a
+    converged GICP reference."""
     scans = [kitti_scan(i) for i in range(6)]
     gicp = make_baseline("gicp")
     step = [gicp(scans[i], scans[i + 1]) for i in range(5)]  # consecutive frames: GICP converges
@@ -119,7 +121,18 @@ def kitti_pairs():
                 init = step[k] @ init
             ref = refine_ground_truth(scans[i], scans[i + gap], init, method="gicp").T
             pairs.append((scans[i], scans[i + gap], ref))
+            pairs.append((scans[i + gap], scans[i], np.linalg.inv(ref)))
     return pairs
+
+
+def attribution(ours: dict, search: dict) -> dict:
+    """The network's mean errors over all pairs as a fraction of the search's alone (< 1: the learned
+    layers improve on the search)."""
+    out = {}
+    for k in ("rte_mean_all", "rre_mean_all"):
+        a, b = ours.get(k), search.get(k)
+        out[k] = None if a is None or not b else a / b
+    return out
 
 
 def _machine() -> str:
@@ -168,6 +181,8 @@ def main() -> int:
     model = recipes.load_model(ckpt).eval()
     net = lambda s, t: model.register(s, t)  # noqa: E731
     gicp = make_baseline("gicp")
+    # the pipeline with the learned layers taken out: the network's own search, alone
+    search = make_baseline("bev-search", model=model) if model.coarse_search is not None else None
 
     sim = simulator_pairs(args.seeds, args.frames, args.gap)
     ours, est = score(net, sim)
@@ -175,8 +190,14 @@ def main() -> int:
                              "regformer_pp": ours, "gicp_identity": score(gicp, sim)[0],
                              "translation_diagnostic": translation_diagnostic(est, sim)}}
     real = kitti_pairs()
-    results["kitti_real_1_to_5_frames"] = {"pairs": len(real), "reference": "converged GICP (chained init)",
+    results["kitti_real_1_to_5_frames"] = {"pairs": len(real), "orders": "both",
+                                           "reference": "converged GICP (chained init)",
                                            "regformer_pp": score(net, real)[0]}
+    if search is not None:
+        for key, pairs in (("simulator", sim), ("kitti_real_1_to_5_frames", real)):
+            results[key]["bev_search_alone"] = score(search, pairs)[0]
+            results[key]["network_over_search"] = attribution(results[key]["regformer_pp"],
+                                                              results[key]["bev_search_alone"])
     r, g = results["simulator"]["regformer_pp"], results["simulator"]["gicp_identity"]
     bars = {
         "rr>=0.95": r["rr"] >= 0.95,
@@ -209,7 +230,9 @@ def main() -> int:
 
             training["learning_curve"] = [
                 {k: r.get(k) for k in ("step", "schedule_step", "rr", "rr_forward", "rr_reverse", "rte_mean_all",
-                                       "rre_mean_all", "inject_rr")} for r in read_validation(args.run)]
+                                       "rre_mean_all", "rte_l0", "rre_l0", "rte_l1", "rre_l1", "rte_l2", "rre_l2",
+                                       "rte_l3", "rre_l3", "inject_rr", "inject_offset_rte_mean_all",
+                                       "inject_offset_rre_mean_all")} for r in read_validation(args.run)]
         card = {"model": model.config.description or "regformer_pp_kitti", "config": model.config.to_dict(),
                 "training": training, "evaluation": results, "properties": properties,
                 "properties_note": "tests/realdata.py trained_properties on the real KITTI frames: the worst over its pairs",
