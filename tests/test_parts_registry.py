@@ -64,12 +64,21 @@ class PointMLP(Backbone):
 
 
 # ------------------------------------------------------------------------------ registries
+SHIPPED = ["point_swin", "point_transformer", "pointnet2", "range_cnn"]
+
+
+def shipped(names):
+    """The names of ``names`` that lidarreg registers (other tests and docs pages add their own)."""
+    return [n for n in names if BACKBONES.entry(n).module.startswith("lidarreg.")]
+
+
 def test_the_shipped_parts_are_registered_and_the_registry_is_a_mapping():
-    assert lidarreg.list_backbones() == ["point_swin", "point_transformer", "pointnet2", "range_cnn"]
-    assert lidarreg.list_backbones("point_*") == ["point_swin", "point_transformer"]
+    assert shipped(lidarreg.list_backbones()) == SHIPPED
+    assert shipped(lidarreg.list_backbones("point_*")) == ["point_swin", "point_transformer"]
     assert BACKBONES["range_cnn"] is RangeCNNBackbone and "pointnet2" in BACKBONES and "resnet" not in BACKBONES
-    assert sorted(BACKBONES) == lidarreg.list_backbones() and len(BACKBONES) == 4
-    assert lidarreg.list_associations() == ["3dflow_cost_volume", "bat", "pwclo_cost_volume"]
+    assert sorted(BACKBONES) == lidarreg.list_backbones() and len(BACKBONES) == len(lidarreg.list_backbones())
+    assert [n for n in lidarreg.list_associations() if ASSOCIATIONS.entry(n).module.startswith("lidarreg.")] == [
+        "3dflow_cost_volume", "bat", "pwclo_cost_volume"]
     assert ASSOCIATIONS["bat"] is lidarreg.BijectiveAssociation
     with pytest.raises(ValueError, match="unknown backbone 'resnet'.*point_swin, point_transformer"):
         lidarreg.create_backbone("resnet")
@@ -186,7 +195,7 @@ def test_the_run_folder_is_that_of_the_model():
 
 # --------------------------------------------------------------------------- check_backbone
 def test_the_shipped_backbones_pass_check_backbone():
-    for name in lidarreg.list_backbones():
+    for name in SHIPPED:
         report = check_backbone(name, sensor="vlp16")
         assert report.levels == ((4, 224, 16), (2, 112, 32), (1, 56, 64), (1, 28, 64)), name
         assert report.checks[-1] == "gradients"
