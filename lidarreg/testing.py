@@ -25,7 +25,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-__all__ = ["BackboneCheckError", "BackboneReport", "check_backbone"]
+__all__ = ["CHECKS", "BackboneCheckError", "BackboneReport", "check_backbone"]
 
 #: the properties :func:`check_backbone` checks, in order
 CHECKS = ("forward", "levels", "shapes", "masks", "points", "row_elevation", "invalid pixels", "batch", "gradients")

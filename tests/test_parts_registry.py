@@ -249,3 +249,27 @@ def test_check_backbone_fails_on_points_that_are_not_the_scans_and_on_features_a
         check_backbone(nn.Linear(3, 3), sensor="vlp16")
     with pytest.raises(ValueError, match="at least 2"):
         check_backbone(PointMLP(4), batch=1)
+
+
+def test_a_users_association_registers_builds_into_a_recipe_and_its_module_is_recorded(tmp_path):
+    from lidarreg.layers import PWCLOCostVolume
+
+    @lidarreg.register_association
+    def small_cost_volume(dim=64, k_target=8):
+        """A PWCLO cost volume with fewer target neighbours (a user's association)."""
+        return PWCLOCostVolume(dim=dim, k_target=k_target)
+
+    try:
+        assert "small_cost_volume" in lidarreg.list_associations("small_*")
+        model = recipes.create_model("regformer_pp_kitti", sensor="vlp16", association="small_cost_volume",
+                                     association_kwargs={"k_target": 4})
+        assert isinstance(model.association, PWCLOCostVolume) and model.association.k_target == 4
+        with pytest.raises(TypeError, match="association 'small_cost_volume' takes no setting 'heads'"):
+            recipes.create_model("regformer_pp_kitti", association="small_cost_volume", association_kwargs={"heads": 2})
+        with pytest.raises(TypeError, match="association 'small_cost_volume' does not take bat_heads"):
+            recipes.create_model("regformer_pp_kitti", association="small_cost_volume", bat_heads=4)
+        path = lidarreg.save_model(model, tmp_path / "m.safetensors")
+        assert lidarreg.models.checkpoint_info(path).imports == (__name__,)  # the module that registers it
+        assert lidarreg.load_model(path).association.k_target == 4
+    finally:
+        ASSOCIATIONS._entries.pop("small_cost_volume", None)
