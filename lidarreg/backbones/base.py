@@ -10,7 +10,10 @@ network can swap backbones by name (RegFormer++ Table 10):
 * ``strides``: the cumulative (row, column) stride of each level w.r.t. the input.
 
 Each level's ``xyz`` holds real points (zeros where invalid), its features are zero at
-invalid pixels, and its ``row_elevation`` is the input's, sampled at the level's rows.
+invalid pixels, and its ``row_elevation`` is the input's, sampled at the level's rows. A
+backbone of one's own registers by name with ``@lidarreg.register_backbone``
+(:mod:`lidarreg.backbones.registry`); :func:`lidarreg.testing.check_backbone` checks that it
+keeps this interface.
 """
 
 from __future__ import annotations
