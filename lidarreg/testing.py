@@ -84,8 +84,9 @@ def check_backbone(backbone: nn.Module | str, sensor: Any = "vlp16", *, image: A
 
     Args:
         backbone: a backbone module, or a registered name (built with ``settings``).
-        sensor: a sensor preset name or a :class:`lidarreg.Sensor` for the simulated scans.
-        image: a :class:`lidarreg.RangeImage` (at least 2 clouds) instead of simulated scans.
+        sensor: the sensor preset of the simulated scans (``lidarreg.list_sensors()``).
+        image: a :class:`lidarreg.RangeImage` (at least 2 clouds) instead of simulated scans
+            (e.g. real scans, or those of another sensor).
         batch: simulated scans (at least 2).
         seed: of the simulated drive, the dropped pixels and the loss weights.
         atol: tolerance of the comparisons of features (points and masks must be equal).
@@ -123,6 +124,8 @@ def _inputs(sensor: Any, image: Any, batch: int, seed: int) -> tuple[Tensor, Ten
 
         scans = [s.points for s in Simulator(sensor, seed=seed).scans(batch)]
         image = RangeProjection(sensor)(scans)
+    if not all(hasattr(image, f) for f in ("xyz", "mask", "row_elevation")):
+        raise TypeError(f"image must be a lidarreg.RangeImage (xyz, mask, row_elevation), got {type(image).__name__}")
     xyz, mask = image.xyz, image.mask
     if xyz.shape[0] < 2:
         raise ValueError(f"the image must hold at least 2 clouds (the batch check compares them), got {xyz.shape[0]}")
