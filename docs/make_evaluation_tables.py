@@ -134,11 +134,15 @@ def example(cache: Path) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("tables", nargs="*", default=["hard", "far", "example"], choices=["hard", "far", "example"])
+    ap.add_argument("tables", nargs="*", help="hard, far and / or example (default: all three)")
     ap.add_argument("--cache", type=Path, default=ROOT / ".cache")
     args = ap.parse_args()
     warnings.filterwarnings("ignore", message=".*ring index.*")
-    for name in args.tables:
+    tables = args.tables or ["hard", "far", "example"]
+    unknown = sorted(set(tables) - {"hard", "far", "example"})
+    if unknown:
+        ap.error(f"unknown table(s) {', '.join(unknown)}: expected hard, far or example")
+    for name in tables:
         print(f"## {name}\n")
         {"hard": hard, "far": far, "example": example}[name](args.cache)
         print()

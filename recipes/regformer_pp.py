@@ -23,6 +23,7 @@ from torch import Tensor, nn
 from lidarreg.geometry import compose_qt, se3_from_qt, se3_to_qt
 from lidarreg.layers import (BEVPoseSearch, FeatureOT, PoseHead, ProcrustesPoseHead, PWCPoseRefiner, PyramidLevel, RangeImage,
                              RangeProjection, RegistrationLoss, log_sinkhorn, soft_correspondences)
+from lidarreg.layers.bev_search import pad_clouds
 from lidarreg.layers.confidence import PoseConfidence
 from lidarreg.models import ModelSpec, RegistrationModel, RegistrationOutput, model_spec
 
@@ -105,19 +106,28 @@ class RegFormer(RegistrationModel, nn.Module):
 
         ``init_pose``: optional ``(q (B, 4), t (B, 3))`` that replaces the initial pose
         ``(q3, t3)`` of the head (a diagnostic: what the refiner makes of a given start).
+        The BEV search (``coarse_pose="bev_search"``) reads every point of the clouds given,
+        not only those the projection keeps.
         """
         src_img, tgt_img = self.project(source), self.project(target)
         if src_img.xyz.shape != tgt_img.xyz.shape:
             raise ValueError(f"source and target images differ: {tuple(src_img.xyz.shape)} vs {tuple(tgt_img.xyz.shape)}")
+        points = None
+        if self.coarse_search is not None and not isinstance(source, RangeImage) and not isinstance(target, RangeImage):
+            one = lambda c: [c] if isinstance(c, (np.ndarray, Tensor)) and c.ndim == 2 else c  # noqa: E731
+            points = (*pad_clouds(one(source), self.device), *pad_clouds(one(target), self.device))
         return self.network(src_img.xyz, src_img.mask, tgt_img.xyz, tgt_img.mask,
                             src_img.row_elevation, tgt_img.row_elevation, return_attention=return_attention,
-                            init_pose=init_pose)
+                            init_pose=init_pose, search_points=points)
 
     def network(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
                 src_row_elevation: Tensor | None = None, tgt_row_elevation: Tensor | None = None,
-                *, return_attention: bool = False, init_pose: tuple[Tensor, Tensor] | None = None
-                ) -> RegistrationOutput:
+                *, return_attention: bool = False, init_pose: tuple[Tensor, Tensor] | None = None,
+                search_points: tuple[Tensor, Tensor, Tensor, Tensor] | None = None) -> RegistrationOutput:
         """The network on range images: xyz (B, H, W, 3), masks (B, H, W), row elevations (B, H).
+
+        ``search_points``: ``(src (B, N, 3), src_mask (B, N), tgt (B, M, 3), tgt_mask (B, M))``,
+        the points the BEV search reads (None: the images' valid pixels).
 
         Tensors in, tensors out: this is what ``torch.compile`` and ``torch.export`` see.
         """
@@ -154,8 +164,8 @@ class RegFormer(RegistrationModel, nn.Module):
             q3, t3_, logits = self.pose_head(me, _flat(s3.feat), mask3, return_logits=True)
         if self.coarse_search is not None:  # the head's yaw corrected, the translation searched;
             # the head's own translation becomes a learned residual of the searched one
-            q3, t_search, _ = self.coarse_search(_flat(src_xyz), src_mask.flatten(1), _flat(tgt_xyz),
-                                                 tgt_mask.flatten(1), q3)
+            pts = search_points or (_flat(src_xyz), src_mask.flatten(1), _flat(tgt_xyz), tgt_mask.flatten(1))
+            q3, t_search, _ = self.coarse_search(*pts, q3)
             t3_ = t_search + t3_
         if init_pose is not None:
             q3, t3_ = (x.to(q3) for x in init_pose)

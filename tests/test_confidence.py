@@ -169,3 +169,76 @@ def test_register_json_says_what_it_did_and_warns_when_not_accepted(tmp_path, hd
     assert res.exit_code == 0
     assert "warning: the pose is not accepted" in res.stderr and "NOT accepted" in res.stdout
     assert "sensor hdl64" in res.stdout
+
+
+def test_eval_and_odometry_report_the_confidence(tmp_path, hdl64_pair):
+    from lidarreg.datasets import KITTIOdometry
+    from lidarreg.evaluation.harness import evaluate
+    from lidarreg.evaluation.odometry import PairwiseOdometry, run_odometry
+    from lidarreg.sim import write_kitti_sequence
+
+    src, tgt, gt = hdl64_pair
+
+    def the_truth(source, target, init=None):
+        return gt
+
+    the_truth.name = "the-truth"
+    folder = tmp_path / "seq"
+    write_kitti_sequence(folder, [(src, np.linalg.inv(gt)), (tgt, np.eye(4)), (_far_away(tgt), np.eye(4))])
+    from lidarreg.data.pairs import Pair
+
+    # the second pair's scans do not overlap: the same "right" transform is not accepted there
+    res = evaluate(KITTIOdometry(folder), [Pair(0, 1, gt), Pair(2, 1, gt)], the_truth, warmup=0)
+    assert [r.accepted for r in res.records] == [True, False] and all(r.success for r in res.records)
+    c = res.confidence
+    assert (c.successes, c.failures, c.accepted_successes) == (2, 0, 0.5) and math.isnan(c.auroc)
+    out = res.to_dict(pairs=True)
+    assert out["confidence"]["accepted_successes"] == 0.5 and out["confidence"]["auroc"] is None
+    assert [p["accepted"] for p in out["per_pair"]] == [True, False] and "AUROC n/a" in res.format()
+    # odometry: the motion to a frame that is not accepted is marked
+    odo = PairwiseOdometry(lambda s, t, init=None: np.eye(4))
+    run_odometry([src, src, _far_away(src)], odo)
+    assert odo.accepted == [True, True, False] and odo.confidences[2] < DEFAULT_THRESHOLD
+
+
+# ------------------------------------------------------------------ register says what it did
+def test_the_search_reads_every_point_not_only_the_projected_ones():
+    import lidarreg
+    import recipes
+
+    sensor = lidarreg.Sensor(32, 512, 3.0, -25.0, 80.0, rows="elevation", name="small32x512")
+    net = recipes.create_model("regformer_pp_kitti_bev", sensor=sensor).eval()
+    seen = []
+    search = net.coarse_search.forward
+    net.coarse_search.forward = lambda *a: seen.append([x.shape for x in a[:4]] + [int(a[1].sum())]) or search(*a)
+    src, tgt, _ = _pair(3, 5.0, (4.0, 1.0))
+    src = torch.cat([src, torch.tensor([[5.0, 0.0, 30.0], [float("nan"), 0.0, 0.0]])])  # far above the field of view
+    with torch.no_grad():
+        net([src], [tgt])
+    (s_shape, _, t_shape, _, valid), = seen
+    assert s_shape == (1, src.shape[0], 3) and t_shape == (1, tgt.shape[0], 3)
+    assert valid == src.shape[0] - 1  # every finite point, not the 32 x 512 pixels the projection keeps
+    seen.clear()
+    with torch.no_grad():  # given range images, the search reads their pixels
+        net(net.project([src]), net.project([tgt]))
+    assert seen[0][0] == (1, 32 * 512, 3)
+
+
+def test_register_names_a_sensor_mismatch_with_the_retained_fraction():
+    from pathlib import Path
+
+    from typer.testing import CliRunner
+
+    from lidarreg.cli import app
+
+    data = Path(__file__).resolve().parents[2] / "shared" / "data" / "fastgicp_pcd"
+    if not data.is_dir():
+        pytest.skip(f"the real scans are not there ({data})")
+    a, b = sorted(data.glob("*.pcd"))
+    res = CliRunner().invoke(app, ["register", str(a), str(b), "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout[res.stdout.index("{"):])
+    assert (out["model"], out["sensor"], out["output_level"]) == ("regformer_pp_kitti_bev", "hdl64", 3)
+    mismatch = [w for w in out["warnings"] if "does not fit the hdl64 sensor" in w]
+    assert len(mismatch) == 2 and all("--sensor" in w and "hdl32" in w and "% of its points" in w for w in mismatch)
+    assert "ring index" not in res.stderr  # the raw torch warning is not printed besides

@@ -402,9 +402,10 @@ class KissICPRegistration:
 class BEVSearchRegistration:
     """The BEV structure search of the bundled network alone, as a method: no learned weight.
 
-    The source and the target are projected by the network's :class:`lidarreg.RangeProjection`
-    and registered by its :class:`lidarreg.BEVPoseSearch` from the identity rotation, exactly as
-    the network's coarse pose is searched (the network then adds its head's learned residual and,
+    The source and the target are registered by the network's :class:`lidarreg.BEVPoseSearch`
+    from the identity rotation (on every point of the scans), and the pose's confidence is
+    computed on the scans projected by its :class:`lidarreg.RangeProjection`, exactly as the
+    network's coarse pose is searched and its confidence computed (the network then adds its head's learned residual and,
     below its output level, the refiner); both modules and their settings come from the
     weights' own config (ground-levelled, the whole circle of yaws, for the bundled weights).
     Where the network's output differs from this method's, its learned layers did it.
@@ -435,7 +436,7 @@ class BEVSearchRegistration:
         self.confidence = getattr(net, "confidence", None)
 
     def estimate(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None = None) -> Estimate:
-        """The searched pose and its confidence (on the projected scans, as the network's)."""
+        """The searched pose (every point) and its confidence (the projected scans, as the network's)."""
         import torch
 
         from ..geometry import quat_identity, se3_from_qt
@@ -444,12 +445,15 @@ class BEVSearchRegistration:
         T0 = None if init is None else check_init(init)
         if T0 is not None:
             src = (src.astype(np.float64) @ T0[:3, :3].T + T0[:3, 3]).astype(np.float32)
+        from ..layers.bev_search import pad_clouds
+
         with torch.inference_mode():
             s_img = self.projection([torch.from_numpy(src)])
             t_img = self.projection([torch.from_numpy(tgt)])
             s_xyz, s_mask = s_img.xyz.flatten(1, 2), s_img.mask.flatten(1)
             t_xyz, t_mask = t_img.xyz.flatten(1, 2), t_img.mask.flatten(1)
-            q, t, _ = self.search(s_xyz, s_mask, t_xyz, t_mask, quat_identity(1))
+            # the search reads every point of the scans, as the network's; the confidence the images
+            q, t, _ = self.search(*pad_clouds([src]), *pad_clouds([tgt]), quat_identity(1))
             T = se3_from_qt(q, t)
             if self.confidence is None:
                 out = score_pose(src, tgt, T[0].double().numpy())

@@ -44,7 +44,32 @@ from ..geometry import matrix_to_quat, quat_mul, quat_to_matrix
 from .checks import check_mask, check_tensor
 from .ground import ground_plane, level_rotation
 
-__all__ = ["BEVPoseSearch", "BEVSearchOutput", "bev_structure_map"]
+__all__ = ["BEVPoseSearch", "BEVSearchOutput", "bev_structure_map", "pad_clouds"]
+
+
+def pad_clouds(clouds, device=None) -> tuple[Tensor, Tensor]:
+    """A batch of clouds as one padded tensor, for the search to read every point of a scan.
+
+    Args:
+        clouds: a list of B (N_i, 3+) point arrays or tensors (x, y, z first).
+        device: of the result (None: the first cloud's, the CPU for arrays).
+
+    Returns:
+        ``(xyz (B, N, 3) float32, mask (B, N) bool)`` with ``N = max N_i``; ``mask`` marks the
+        points given whose coordinates are finite.
+    """
+    pts = [torch.as_tensor(c)[:, :3] for c in clouds]
+    if not pts:
+        raise ValueError("pad_clouds: no clouds")
+    device = pts[0].device if device is None else device
+    n = max(p.shape[0] for p in pts)
+    xyz = torch.zeros(len(pts), n, 3, device=device)
+    mask = torch.zeros(len(pts), n, dtype=torch.bool, device=device)
+    for b, p in enumerate(pts):
+        p = p.to(device=device, dtype=torch.float32)
+        xyz[b, : p.shape[0]] = p.nan_to_num(0.0, 0.0, 0.0)
+        mask[b, : p.shape[0]] = torch.isfinite(p).all(-1)
+    return xyz, mask
 
 
 def bev_structure_map(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, extent: float = 40.0,
