@@ -105,6 +105,7 @@ nav:
       - lidarreg.evaluation.odometry: api/odometry.md
       - lidarreg.evaluation.baselines: api/baselines.md
       - lidarreg.evaluation.ground_truth: api/ground_truth.md
+      - lidarreg.evaluation.hard_set: api/hard_set.md
       - lidarreg.evaluation.plots: api/plots.md
       - lidarreg.cli: api/cli.md
       - lidarreg_ops: api/lidarreg_ops.md

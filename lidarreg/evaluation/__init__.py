@@ -9,6 +9,7 @@
   GICP, KISS-ICP) and the GICP polish;
 * :mod:`lidarreg.evaluation.ground_truth`: ICP refinement of the ground-truth poses of a
   pair list;
+* :mod:`lidarreg.evaluation.hard_set`: the hard simulated pairs the confidence is calibrated on;
 * :mod:`lidarreg.evaluation.plots`: recall curves, trajectories, learning curves.
 
 The modules load on first access; ``lidarreg.metrics`` is an alias of
@@ -20,7 +21,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-_SUBMODULES = frozenset({"baselines", "ground_truth", "harness", "metrics", "odometry", "plots"})
+_SUBMODULES = frozenset({"baselines", "ground_truth", "hard_set", "harness", "metrics", "odometry", "plots"})
 
 
 def __getattr__(name: str) -> Any:

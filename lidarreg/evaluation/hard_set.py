@@ -131,10 +131,3 @@ def hard_pairs(seeds: tuple[Sequence[int], Sequence[int]] = CALIBRATION_SEEDS, *
             out.append(HardPair(p2, p1, None, "cross", s2))
     return out
 
-
-def describe(pairs: Sequence[HardPair]) -> dict[str, Any]:
-    """``{kind: count}`` of a list of pairs."""
-    counts: dict[str, int] = {}
-    for p in pairs:
-        counts[p.kind] = counts.get(p.kind, 0) + 1
-    return counts

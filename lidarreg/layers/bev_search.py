@@ -62,6 +62,10 @@ def pad_clouds(clouds, device=None) -> tuple[Tensor, Tensor]:
     if not pts:
         raise ValueError("pad_clouds: no clouds")
     device = pts[0].device if device is None else device
+    if len(pts) == 1:  # one cloud: no copy into a padded batch
+        p = pts[0].to(device=device, dtype=torch.float32)
+        mask = torch.isfinite(p).all(-1)
+        return (p if bool(mask.all()) else p.nan_to_num(0.0, 0.0, 0.0))[None], mask[None]
     n = max(p.shape[0] for p in pts)
     xyz = torch.zeros(len(pts), n, 3, device=device)
     mask = torch.zeros(len(pts), n, dtype=torch.bool, device=device)
