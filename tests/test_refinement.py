@@ -528,10 +528,11 @@ def test_procrustes_residual_recovers_the_true_pose_from_exact_matches():
     the points' spacing), sharp matches find every warped point's own target point, and the
     Procrustes residual of level 2 lands on the true pose; levels 1 and 0 keep it."""
     src, tgt, coarse, (q, t) = small_pair(dtype=torch.float64, steps=FULL_STEPS)
-    refiner = small_refiner(residual="procrustes").double()
+    refiner = small_refiner(residual="procrustes", match_radius=None).double()
     with torch.no_grad():
         for cv, head in zip(refiner.cost, refiner.head):
             cv.log_beta.fill_(math.log(1e6))  # per m^2: one-hot on the nearest target point
+            cv.tangent_logit.fill_(40.0)  # the whole match, not only its part along the normal
             head.log_prior.fill_(-40.0)  # no pull towards the identity rotation
     q0, t0 = offset_pose(q, t, 0.03, 0.1)
     T = se3_from_qt(q, t)
@@ -549,11 +550,15 @@ def test_procrustes_residual_recovers_the_true_pose_from_exact_matches():
 
 
 def test_cost_volume_matches_are_soft_nearest_neighbours():
-    """With zero match logits the correspondence is ``Σ_k softmax_k(-beta d^2) q_k`` over the
-    point-to-patch neighbours: the nearest one for a large beta, their mean for a tiny one."""
+    """With zero match logits and the whole in-plane part (gain 1), the correspondence is
+    ``Σ_k softmax_k(-beta d^2) q_k`` over the point-to-patch neighbours: the nearest one for
+    a large beta, their mean for a tiny one; a point needs 3 neighbours."""
     src, tgt, _, (q, t) = small_pair(dtype=torch.float64, steps=FULL_STEPS)
     q0, t0 = offset_pose(q, t, 0.4, 1.0)
-    refiner = small_refiner(residual="procrustes").double()
+    refiner = small_refiner(residual="procrustes", match_radius=None).double()
+    with torch.no_grad():
+        for cv in refiner.cost:
+            cv.tangent_logit.fill_(40.0)
     lvl_s, lvl_t = src[0], tgt[0]
     B, h, w, _ = lvl_s.xyz.shape
     warped = refiner.warp(lvl_s.xyz, lvl_s.mask, q0.expand(B, 4), t0.expand(B, 3))
@@ -567,8 +572,9 @@ def test_cost_volume_matches_are_soft_nearest_neighbours():
         with torch.no_grad():
             cv.log_beta.fill_(math.log(beta))
             out = cv(lvl_s, lvl_t, warped, pixels)
-        has = ok.any(-1)
+        has = ok.sum(-1) >= 3
         assert torch.equal(out.has_match, has & lvl_s.mask)
+        assert bool((out.mass[has] >= 0).all() and (out.mass[has] <= 1).all()) and float(out.mass[~has].abs().max()) == 0
         if beta > 1:
             expect = nbr[..., 0, :]
         else:
@@ -576,6 +582,32 @@ def test_cost_volume_matches_are_soft_nearest_neighbours():
         torch.testing.assert_close(out.corr[has], expect[has], rtol=1e-9, atol=1e-8)
         assert float(out.corr[~has].abs().max()) == 0.0
         assert out.cost.shape == (B, h, w, cv.out_channels)
+
+
+def test_cost_volume_matches_lie_on_the_target_plane():
+    """Untrained (in-plane gain near 0), a match is the foot of the warped point on the plane of
+    its target neighbours: on a planar target the match moves the point along the normal only,
+    onto the plane, whatever the in-plane offset; neighbours beyond match_radius do not count."""
+    B, h, w = 1, 8, 64
+    u, v = torch.meshgrid(torch.linspace(-6, 6, h, dtype=torch.float64), torch.linspace(-12, 12, w, dtype=torch.float64),
+                          indexing="ij")
+    wall = torch.stack([torch.full_like(u, 10.0), v, u], -1)[None]  # the plane x = 10
+    mask = torch.ones(B, h, w, dtype=torch.bool)
+    feat = torch.zeros(B, h, w, 4, dtype=torch.float64)
+    shift = torch.tensor([0.3, 0.2, -0.1], dtype=torch.float64)  # 0.3 m off the wall, 0.22 m along it
+    src = PyramidLevel(wall - shift, feat, mask)
+    tgt = PyramidLevel(wall, feat, mask)
+    pixels = torch.stack(torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij"), -1)[None]
+    cv = AttentiveCostVolume(4, kernel_target=(5, 7), k_target=8, matches=True, match_tangent=1e-9).double()
+    out = cv(src, tgt, src.xyz, pixels)
+    assert bool(out.has_match.all())
+    inner = (slice(None), slice(2, -2), slice(3, -3))  # full windows
+    torch.testing.assert_close(out.corr[inner][..., 0], torch.full((h - 4, w - 6), 10.0, dtype=torch.float64)[None],
+                               rtol=0, atol=1e-6)  # on the plane
+    torch.testing.assert_close(out.corr[inner][..., 1:], src.xyz[inner][..., 1:], rtol=0, atol=1e-6)  # no in-plane move
+    assert float(out.mass[inner].min()) > 0.1  # planar neighbourhoods weigh
+    near = AttentiveCostVolume(4, kernel_target=(5, 7), k_target=8, matches=True, match_radius=0.05).double()
+    assert not bool(near(src, tgt, src.xyz, pixels).has_match.any())  # every neighbour beyond 5 cm
 
 
 def test_procrustes_residual_with_own_points_as_matches_keeps_the_start():
@@ -587,7 +619,7 @@ def test_procrustes_residual_with_own_points_as_matches_keeps_the_start():
     randomise_heads(refiner)
     for cv in refiner.cost:
         cv.register_forward_hook(lambda m, args, out: CostVolumeOutput(out.cost, args[2] * out.has_match[..., None],
-                                                                       out.has_match))
+                                                                       out.has_match, out.mass))
     q0, t0 = offset_pose(q, t, 0.5, 2.0)
     with torch.no_grad():
         poses, _ = refiner(src, tgt, coarse, q0.expand(2, 4), t0.expand(2, 3))

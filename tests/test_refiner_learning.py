@@ -86,7 +86,7 @@ class Setup(nn.Module):
         elif sabotage == "zero_cost":  # nothing of the target: zero costs, every point its own match
             for cv in self.refiner.cost:
                 cv.register_forward_hook(lambda m, args, out: CostVolumeOutput(
-                    torch.zeros_like(out.cost), args[2] * out.has_match[..., None], out.has_match))
+                    torch.zeros_like(out.cost), args[2] * out.has_match[..., None], out.has_match, out.mass))
 
     def forward(self, src_img, tgt_img, q, t):
         src, tgt = self.encoder(src_img), self.encoder(tgt_img)

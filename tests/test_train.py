@@ -564,7 +564,8 @@ def test_cli_user_errors_exit_2_with_one_line(tmp_path):
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 2 and "Traceback" not in err
     assert err.strip().splitlines() == [
-        "error: train config: unknown key optim.lrr in optim; valid keys: lr, betas, eps, weight_decay, grad_clip_norm"]
+        "error: train config: unknown key optim.lrr in optim; valid keys: lr, betas, eps, weight_decay, grad_clip_norm, "
+        "train_only"]
 
 
 def test_cli_errors_for_missing_files_and_resume(tmp_path):

@@ -77,14 +77,16 @@ class CostVolumeOutput(NamedTuple):
 
     Attributes:
         cost: (B, h, w, C) the cost volume, zero at invalid source pixels.
-        corr: (B, h, w, 3) the soft correspondence of every source point in the target
-            frame, zero where ``has_match`` is False.
-        has_match: (B, h, w) bool: valid source pixels with at least one target neighbour.
+        corr: (B, h, w, 3) the correspondence of every source point in the target frame,
+            zero where ``has_match`` is False.
+        has_match: (B, h, w) bool: valid source pixels with at least 3 target neighbours.
+        mass: (B, h, w) the planarity of each match's neighbourhood in [0, 1] (0 without a match).
     """
 
     cost: Tensor
     corr: Tensor
     has_match: Tensor
+    mass: Tensor
 
 
 class AttentiveCostVolume(nn.Module):
@@ -127,13 +129,24 @@ class AttentiveCostVolume(nn.Module):
         mlp2: widths of the attention MLPs; must end with ``mlp1[-1]``.
         target_channels: feature channels of the target if they differ (default
             ``in_channels``).
-        matches: also return a soft correspondence of every source point (for
-            correspondence-based pose residuals, :class:`lidarreg.ProcrustesPoseHead`): one
-            scalar match logit per target neighbour, ``s_ik = softmax_k(w · h_ik + b -
-            beta |q_k - p_i|^2)`` with a learned ``beta = exp(log_beta)`` (initially
-            ``match_beta`` per m^2) and ``w``, ``b`` starting at 0, so that an untrained match
-            is a distance-weighted mean of the nearest target points; ``y_i = Σ_k s_ik q_k``.
+        matches: also return a correspondence of every source point (for
+            correspondence-based pose residuals, :class:`lidarreg.ProcrustesPoseHead`). A soft
+            match among the target neighbours, ``c_i = Σ_k s_ik q_k`` with one scalar logit per
+            neighbour, ``s_ik = softmax_k(w · h_ik + b - beta |q_k - p_i|^2)`` (a learned
+            ``beta = exp(log_beta)``, initially ``match_beta`` per m^2; ``w``, ``b`` start at
+            0), is moved onto the plane of the neighbours: with ``n_i`` the normal of their
+            covariance (smallest eigenvector, no gradient),
+            ``y_i = p_i + n_i n_i^T (c_i - p_i) + g (I - n_i n_i^T)(c_i - p_i)``, with a learned
+            gain ``g = sigmoid(tangent_logit)`` of the in-plane part (initially
+            ``match_tangent``). Untrained, a match is then the foot of the point on the target
+            surface (point-to-plane): samples of one sensor grid, which never coincide, pull
+            along the surface no more. A point with fewer than 3 neighbours has no match; the
+            others' mass is their planarity ``(l2 - l1) / l3`` (covariance eigenvalues,
+            ascending), so points on edges and in clutter weigh less.
         match_beta: the initial ``beta`` (per m^2).
+        match_radius: target neighbours farther than this (metres) from ``p_i`` take no part in
+            its match (None: all ``k_target``).
+        match_tangent: the initial in-plane gain ``g``, in (0, 1).
         wrap: wrap windows around the azimuth seam (360-degree scans).
         backend: backend of :func:`lidarreg_ops.window_select_k`.
 
@@ -144,9 +157,10 @@ class AttentiveCostVolume(nn.Module):
         pixels: (B, h, w, 2) int64 (row, col) of the warped points in the target image,
             (-1, -1) for points that cannot be re-projected (they find nothing).
         Returns (B, h, w, ``mlp1[-1]``), zero at invalid source pixels. With
-        ``matches=True``: :class:`CostVolumeOutput` ``(cost, corr (B, h, w, 3) the soft
-        correspondences y_i in the target frame, has_match (B, h, w) bool)``; ``corr`` is 0
-        where ``has_match`` is False (invalid sources, or no target neighbour).
+        ``matches=True``: :class:`CostVolumeOutput` ``(cost, corr (B, h, w, 3) the
+        correspondences y_i in the target frame, has_match (B, h, w) bool, mass (B, h, w)
+        the planarity of each match)``; ``corr`` and ``mass`` are 0 where ``has_match`` is
+        False (invalid sources, or fewer than 3 target neighbours).
     """
 
     def __init__(
@@ -163,6 +177,8 @@ class AttentiveCostVolume(nn.Module):
         target_channels: int | None = None,
         matches: bool = False,
         match_beta: float = 2.0,
+        match_tangent: float = 0.05,
+        match_radius: float | None = None,
         wrap: bool = True,
         backend: str | None = None,
         negative_slope: float = 0.1,
@@ -172,6 +188,9 @@ class AttentiveCostVolume(nn.Module):
             raise ValueError(f"in_channels must be an int >= 0, got {in_channels!r}")
         if not (isinstance(match_beta, (int, float)) and not isinstance(match_beta, bool) and match_beta > 0):
             raise ValueError(f"match_beta must be a positive number (per m^2), got {match_beta!r}")
+        if not (isinstance(match_tangent, (int, float)) and not isinstance(match_tangent, bool)
+                and 0 < match_tangent < 1):
+            raise ValueError(f"match_tangent must be a number in (0, 1), got {match_tangent!r}")
         tc = in_channels if target_channels is None else target_channels
         if not isinstance(tc, int) or isinstance(tc, bool) or tc < 0:
             raise ValueError(f"target_channels must be an int >= 0 or None, got {target_channels!r}")
@@ -198,6 +217,8 @@ class AttentiveCostVolume(nn.Module):
         if self.matches:
             self.match_logit = nn.Linear(c, 1)
             self.log_beta = nn.Parameter(torch.tensor(math.log(float(match_beta))))
+            self.match_radius = check_distance(match_radius, "match_radius")
+            self.tangent_logit = nn.Parameter(torch.tensor(math.log(match_tangent / (1 - match_tangent))))
             with torch.no_grad():  # an untrained match: the distance-weighted nearest points
                 self.match_logit.weight.zero_()
                 self.match_logit.bias.zero_()
@@ -275,12 +296,8 @@ class AttentiveCostVolume(nn.Module):
         hk = self.mlp1(torch.cat([e, fi, gk], -1))  # (n, kt, C)
         a = masked_softmax(self.attn_a(torch.cat([self.enc_a(e), hk], -1)), (idx_t >= 0).unsqueeze(-1), dim=-2)
         cost = rows.scatter((a * hk).sum(-2))  # (B, h, w, C)
-        if self.matches:  # y_i = Σ_k softmax_k(w · h_ik + b - beta d_ik^2) q_k
-            nb = idx_t >= 0  # (n, kt)
-            d2 = e[..., 9] ** 2
-            s = masked_softmax(self.match_logit(hk).squeeze(-1) - self.log_beta.exp() * d2, nb, dim=-1)
-            corr = rows.scatter((s.unsqueeze(-1) * qk).sum(-2))  # (B, h, w, 3)
-            has_match = rows.scatter(nb.any(-1, keepdim=True).to(corr.dtype)).squeeze(-1) > 0
+        if self.matches:
+            corr, has_match, mass = self._matches(pw_v, qk, hk, e[..., 9] ** 2, idx_t >= 0, rows)
 
         # (b) patch-to-patch: aggregate the costs of the source neighbours
         xs = zero_invalid(source.xyz, valid)
@@ -296,8 +313,35 @@ class AttentiveCostVolume(nn.Module):
         b = masked_softmax(self.attn_b(torch.cat([self.enc_b(e), fi, cj], -1)), (idx_s >= 0).unsqueeze(-1), dim=-2)
         out = rows.scatter((b * cj).sum(-2))
         if self.matches:
-            return CostVolumeOutput(out, corr, has_match)
+            return CostVolumeOutput(out, corr, has_match, mass)
         return out
+
+    def _matches(self, p: Tensor, qk: Tensor, hk: Tensor, d2: Tensor, nb: Tensor, rows: ValidRows):
+        """The correspondences of the valid source rows: p (n, 3), their neighbours qk (n, k, 3),
+        features hk (n, k, C), squared distances d2 (n, k), validity nb (n, k) -> corr (B, h, w, 3),
+        has_match (B, h, w), mass (B, h, w) (see ``matches`` in the class docstring)."""
+        if self.match_radius is not None:
+            nb = nb & (d2.detach() <= self.match_radius ** 2)
+        s = masked_softmax(self.match_logit(hk).squeeze(-1) - self.log_beta.exp() * d2, nb, dim=-1)
+        c = (s.unsqueeze(-1) * qk).sum(-2)  # the soft match (n, 3)
+        with torch.no_grad():  # the plane of the neighbours: normal and planarity
+            w = nb.to(torch.float64)
+            cnt = w.sum(-1, keepdim=True)
+            q64 = qk.detach().double()
+            mean = (w.unsqueeze(-1) * q64).sum(-2) / cnt.clamp_min(1)
+            dq = (q64 - mean.unsqueeze(-2)) * w.unsqueeze(-1)
+            cov = dq.transpose(-1, -2) @ dq / cnt.clamp_min(1).unsqueeze(-1)
+            evals, evecs = torch.linalg.eigh(cov)
+            normal = evecs[..., 0].to(c.dtype)  # (n, 3)
+            ok = cnt.squeeze(-1) >= 3
+            planarity = ((evals[..., 1] - evals[..., 0]) / evals[..., 2].clamp_min(1e-12)).clamp(0, 1)
+            mass = torch.where(ok & (evals[..., 2] > 0), planarity, torch.zeros_like(planarity)).to(c.dtype)
+        off = c - p
+        along = (off * normal).sum(-1, keepdim=True) * normal
+        y = p + along + torch.sigmoid(self.tangent_logit) * (off - along)
+        y = torch.where(ok.unsqueeze(-1), y, torch.zeros_like(y))
+        has_match = rows.scatter(ok.unsqueeze(-1).to(c.dtype)).squeeze(-1) > 0
+        return rows.scatter(y), has_match, rows.scatter(mass.unsqueeze(-1)).squeeze(-1)
 
 
 # --------------------------------------------------------------------------- #

@@ -309,6 +309,9 @@ class PWCPoseRefiner(nn.Module):
             True)``), and a :class:`lidarreg.ProcrustesPoseHead` solves the weighted
             Procrustes problem between them, with confidences from ``ME_l`` (not in the
             paper; ``docs/refinement.md``).
+        match_radius: with ``residual="procrustes"``, the target neighbours farther than this
+            (metres) from a warped point take no part in its match ((0.5, 1.0, 2.0) at levels
+            0, 1, 2; None for no bound).
         wrap: wrap windows around the azimuth seam.
         backend: backend of :func:`lidarreg_ops.window_select_k`.
 
@@ -352,6 +355,7 @@ class PWCPoseRefiner(nn.Module):
         embedding_mask: bool = True,
         detach_pose: bool = False,
         residual: str = "regression",
+        match_radius=(0.5, 1.0, 2.0),
         wrap: bool = True,
         backend: str | None = None,
     ) -> None:
@@ -359,6 +363,7 @@ class PWCPoseRefiner(nn.Module):
         if residual not in RESIDUALS:
             raise ValueError(f"residual must be one of {', '.join(map(repr, RESIDUALS))}, got {residual!r}")
         self.residual = residual
+        self.match_radius = _per_level(match_radius, "match_radius", check_distance)
         try:
             ch = tuple(int(c) for c in channels)
         except (TypeError, ValueError):
@@ -398,7 +403,8 @@ class PWCPoseRefiner(nn.Module):
             coarse_c = ch[3] if lv == 2 else E
             cv = AttentiveCostVolume(c, self.windows_target[lv], self.k_target[lv], self.window_source[lv],
                                      self.k_source[lv], self.max_dist_source[lv], cost_mlp1, cost_mlp2,
-                                     matches=residual == "procrustes", wrap=wrap, backend=backend)
+                                     matches=residual == "procrustes", match_radius=self.match_radius[lv],
+                                     wrap=wrap, backend=backend)
             up_args = dict(kernel=self.upconv_window[lv], k=self.upconv_k[lv], max_dist=self.upconv_max_dist[lv],
                            mlp=upconv_mlp, mlp2=upconv_mlp2, stride=self.strides[lv], wrap=wrap, backend=backend)
             up = SetUpConv(coarse_c, c, **up_args)
@@ -512,7 +518,7 @@ class PWCPoseRefiner(nn.Module):
             # 3. attentive cost volume
             cv = self.cost[lv](src, tgt, warped, pixels)
             if self.residual == "procrustes":
-                cv, corr, has_match = cv
+                cv, corr, has_match, mass = cv
             # 4. set upconv of the coarser embedding (source frame); the mask upconv searches
             # the same neighbourhoods
             nbrs = self.upconv[lv].neighbours(prev.xyz, prev.mask, src.xyz, src.mask)
@@ -529,7 +535,7 @@ class PWCPoseRefiner(nn.Module):
             if self.residual == "procrustes":  # Δ maps the warped points onto their matches
                 dq, dt, logits = self.head[lv](flatten_pixels(me), flatten_pixels(head_feat), src.mask.flatten(1),
                                                flatten_pixels(warped), flatten_pixels(corr),
-                                               has_match.flatten(1).to(warped.dtype), return_logits=True)
+                                               mass.flatten(1), return_logits=True)
                 logits = logits.reshape(me.shape)
             else:
                 dq, dt, logits = self.head[lv](me, head_feat, src.mask, return_logits=True)
