@@ -31,8 +31,9 @@ import numpy as np
 
 __all__ = ["CALIBRATION_SEEDS", "GAPS", "HardPair", "SPARSE_WORLD", "TEST_SEEDS", "hard_pairs"]
 
-#: (normal drives, drives of the sparse city) of the calibration and of the held-out test
+#: (normal drives, drives of the sparse city) of the calibration: they chose the threshold
 CALIBRATION_SEEDS: tuple[tuple[int, ...], tuple[int, ...]] = ((6000, 6001, 6002), (6003,))
+#: (normal drives, drives of the sparse city) of the held-out test of the threshold
 TEST_SEEDS: tuple[tuple[int, ...], tuple[int, ...]] = ((6100, 6101, 6102), (6103,))
 #: frame gaps of the ``gap-K`` pairs
 GAPS: tuple[int, ...] = (10, 20, 40, 60, 80)
