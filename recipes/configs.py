@@ -115,6 +115,12 @@ class RegFormerConfig:
     """How each refinement level reads its residual pose: ``regression`` (the paper's pose
     head) or ``procrustes`` (a weighted Procrustes solve on the cost volume's soft
     correspondences; ``PWCPoseRefiner(residual=...)``, docs/refinement.md)."""
+    refine_match_radius: Optional[tuple[float, float, float]] = None
+    """Procrustes residual: target neighbours farther than this from a warped point (metres, levels
+    0, 1, 2) take no part in its match (None: no bound)."""
+    refine_match_tangent: float = 1.0
+    """Procrustes residual: the initial in-plane gain of the matches (1: point-to-point, near 0:
+    point-to-plane; docs/refinement.md)."""
     refine_start_noise: tuple[float, float] = (0.0, 0.0)
     """Training only: the refiner starts from the coarse pose moved by a random offset of up to
     this many metres (x, y; a quarter of it in z) and degrees (yaw; a third of it in roll and

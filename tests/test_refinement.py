@@ -532,7 +532,6 @@ def test_procrustes_residual_recovers_the_true_pose_from_exact_matches():
     with torch.no_grad():
         for cv, head in zip(refiner.cost, refiner.head):
             cv.log_beta.fill_(math.log(1e6))  # per m^2: one-hot on the nearest target point
-            cv.tangent_logit.fill_(40.0)  # the whole match, not only its part along the normal
             head.log_prior.fill_(-40.0)  # no pull towards the identity rotation
     q0, t0 = offset_pose(q, t, 0.03, 0.1)
     T = se3_from_qt(q, t)
@@ -550,15 +549,12 @@ def test_procrustes_residual_recovers_the_true_pose_from_exact_matches():
 
 
 def test_cost_volume_matches_are_soft_nearest_neighbours():
-    """With zero match logits and the whole in-plane part (gain 1), the correspondence is
+    """With zero match logits and the whole in-plane part (gain 1, the default), the correspondence is
     ``Σ_k softmax_k(-beta d^2) q_k`` over the point-to-patch neighbours: the nearest one for
     a large beta, their mean for a tiny one; a point needs 3 neighbours."""
     src, tgt, _, (q, t) = small_pair(dtype=torch.float64, steps=FULL_STEPS)
     q0, t0 = offset_pose(q, t, 0.4, 1.0)
     refiner = small_refiner(residual="procrustes", match_radius=None).double()
-    with torch.no_grad():
-        for cv in refiner.cost:
-            cv.tangent_logit.fill_(40.0)
     lvl_s, lvl_t = src[0], tgt[0]
     B, h, w, _ = lvl_s.xyz.shape
     warped = refiner.warp(lvl_s.xyz, lvl_s.mask, q0.expand(B, 4), t0.expand(B, 3))
@@ -585,7 +581,7 @@ def test_cost_volume_matches_are_soft_nearest_neighbours():
 
 
 def test_cost_volume_matches_lie_on_the_target_plane():
-    """Untrained (in-plane gain near 0), a match is the foot of the warped point on the plane of
+    """With an in-plane gain near 0, a match is the foot of the warped point on the plane of
     its target neighbours: on a planar target the match moves the point along the normal only,
     onto the plane, whatever the in-plane offset; neighbours beyond match_radius do not count."""
     B, h, w = 1, 8, 64

@@ -134,19 +134,20 @@ class AttentiveCostVolume(nn.Module):
             match among the target neighbours, ``c_i = Σ_k s_ik q_k`` with one scalar logit per
             neighbour, ``s_ik = softmax_k(w · h_ik + b - beta |q_k - p_i|^2)`` (a learned
             ``beta = exp(log_beta)``, initially ``match_beta`` per m^2; ``w``, ``b`` start at
-            0), is moved onto the plane of the neighbours: with ``n_i`` the normal of their
-            covariance (smallest eigenvector, no gradient),
+            0). With ``n_i`` the normal of the neighbours' covariance (smallest eigenvector, no
+            gradient), the match is
             ``y_i = p_i + n_i n_i^T (c_i - p_i) + g (I - n_i n_i^T)(c_i - p_i)``, with a learned
-            gain ``g = sigmoid(tangent_logit)`` of the in-plane part (initially
-            ``match_tangent``). Untrained, a match is then the foot of the point on the target
-            surface (point-to-plane): samples of one sensor grid, which never coincide, pull
-            along the surface no more. A point with fewer than 3 neighbours has no match; the
-            others' mass is their planarity ``(l2 - l1) / l3`` (covariance eigenvalues,
-            ascending), so points on edges and in clutter weigh less.
+            in-plane gain ``g`` in [0, 1] (initially ``match_tangent``): 1 is the soft match
+            itself (point-to-point), near 0 the foot of the point on the target surface
+            (point-to-plane: in-plane offsets between samples of two sensor grids, which never
+            coincide, pull no more). A point with fewer than 3 neighbours has no match; the
+            mass of the others is ``g + (1 - g) * planarity``, with the planarity
+            ``(l2 - l1) / l3`` of the covariance (eigenvalues ascending): a plane match weighs
+            edges and clutter less.
         match_beta: the initial ``beta`` (per m^2).
         match_radius: target neighbours farther than this (metres) from ``p_i`` take no part in
             its match (None: all ``k_target``).
-        match_tangent: the initial in-plane gain ``g``, in (0, 1).
+        match_tangent: the initial in-plane gain ``g``, in (0, 1].
         wrap: wrap windows around the azimuth seam (360-degree scans).
         backend: backend of :func:`lidarreg_ops.window_select_k`.
 
@@ -177,7 +178,7 @@ class AttentiveCostVolume(nn.Module):
         target_channels: int | None = None,
         matches: bool = False,
         match_beta: float = 2.0,
-        match_tangent: float = 0.05,
+        match_tangent: float = 1.0,
         match_radius: float | None = None,
         wrap: bool = True,
         backend: str | None = None,
@@ -189,8 +190,8 @@ class AttentiveCostVolume(nn.Module):
         if not (isinstance(match_beta, (int, float)) and not isinstance(match_beta, bool) and match_beta > 0):
             raise ValueError(f"match_beta must be a positive number (per m^2), got {match_beta!r}")
         if not (isinstance(match_tangent, (int, float)) and not isinstance(match_tangent, bool)
-                and 0 < match_tangent < 1):
-            raise ValueError(f"match_tangent must be a number in (0, 1), got {match_tangent!r}")
+                and 0 < match_tangent <= 1):
+            raise ValueError(f"match_tangent must be a number in (0, 1], got {match_tangent!r}")
         tc = in_channels if target_channels is None else target_channels
         if not isinstance(tc, int) or isinstance(tc, bool) or tc < 0:
             raise ValueError(f"target_channels must be an int >= 0 or None, got {target_channels!r}")
@@ -218,7 +219,7 @@ class AttentiveCostVolume(nn.Module):
             self.match_logit = nn.Linear(c, 1)
             self.log_beta = nn.Parameter(torch.tensor(math.log(float(match_beta))))
             self.match_radius = check_distance(match_radius, "match_radius")
-            self.tangent_logit = nn.Parameter(torch.tensor(math.log(match_tangent / (1 - match_tangent))))
+            self.tangent = nn.Parameter(torch.tensor(float(match_tangent)))
             with torch.no_grad():  # an untrained match: the distance-weighted nearest points
                 self.match_logit.weight.zero_()
                 self.match_logit.bias.zero_()
@@ -335,10 +336,12 @@ class AttentiveCostVolume(nn.Module):
             normal = evecs[..., 0].to(c.dtype)  # (n, 3)
             ok = cnt.squeeze(-1) >= 3
             planarity = ((evals[..., 1] - evals[..., 0]) / evals[..., 2].clamp_min(1e-12)).clamp(0, 1)
-            mass = torch.where(ok & (evals[..., 2] > 0), planarity, torch.zeros_like(planarity)).to(c.dtype)
+            planarity = torch.where(evals[..., 2] > 0, planarity, torch.zeros_like(planarity)).to(c.dtype)
+        g = self.tangent.clamp(0.0, 1.0)
+        mass = torch.where(ok, g + (1 - g) * planarity, torch.zeros_like(planarity))
         off = c - p
         along = (off * normal).sum(-1, keepdim=True) * normal
-        y = p + along + torch.sigmoid(self.tangent_logit) * (off - along)
+        y = p + along + g * (off - along)
         y = torch.where(ok.unsqueeze(-1), y, torch.zeros_like(y))
         has_match = rows.scatter(ok.unsqueeze(-1).to(c.dtype)).squeeze(-1) > 0
         return rows.scatter(y), has_match, rows.scatter(mass.unsqueeze(-1)).squeeze(-1)

@@ -310,8 +310,9 @@ class PWCPoseRefiner(nn.Module):
             Procrustes problem between them, with confidences from ``ME_l`` (not in the
             paper; ``docs/refinement.md``).
         match_radius: with ``residual="procrustes"``, the target neighbours farther than this
-            (metres) from a warped point take no part in its match ((0.5, 1.0, 2.0) at levels
-            0, 1, 2; None for no bound).
+            (metres) from a warped point take no part in its match (None: no bound).
+        match_tangent: with ``residual="procrustes"``, the initial in-plane gain of the matches
+            (1: point-to-point, near 0: point-to-plane; ``AttentiveCostVolume``).
         wrap: wrap windows around the azimuth seam.
         backend: backend of :func:`lidarreg_ops.window_select_k`.
 
@@ -355,7 +356,8 @@ class PWCPoseRefiner(nn.Module):
         embedding_mask: bool = True,
         detach_pose: bool = False,
         residual: str = "regression",
-        match_radius=(0.5, 1.0, 2.0),
+        match_radius=None,
+        match_tangent=1.0,
         wrap: bool = True,
         backend: str | None = None,
     ) -> None:
@@ -364,6 +366,7 @@ class PWCPoseRefiner(nn.Module):
             raise ValueError(f"residual must be one of {', '.join(map(repr, RESIDUALS))}, got {residual!r}")
         self.residual = residual
         self.match_radius = _per_level(match_radius, "match_radius", check_distance)
+        self.match_tangent = _per_level(match_tangent, "match_tangent", lambda v, n: float(v))
         try:
             ch = tuple(int(c) for c in channels)
         except (TypeError, ValueError):
@@ -404,6 +407,7 @@ class PWCPoseRefiner(nn.Module):
             cv = AttentiveCostVolume(c, self.windows_target[lv], self.k_target[lv], self.window_source[lv],
                                      self.k_source[lv], self.max_dist_source[lv], cost_mlp1, cost_mlp2,
                                      matches=residual == "procrustes", match_radius=self.match_radius[lv],
+                                     match_tangent=self.match_tangent[lv],
                                      wrap=wrap, backend=backend)
             up_args = dict(kernel=self.upconv_window[lv], k=self.upconv_k[lv], max_dist=self.upconv_max_dist[lv],
                            mlp=upconv_mlp, mlp2=upconv_mlp2, stride=self.strides[lv], wrap=wrap, backend=backend)
