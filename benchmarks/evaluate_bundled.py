@@ -9,12 +9,14 @@ Usage::
 
     python benchmarks/evaluate_bundled.py CHECKPOINT [--seeds 1000 1001 1002 1003 1004]
         [--frames 60] [--bundle | --out-dir DIR] [--steps N] [--hours H] [--machine "..."]
-        [--command "..."] [--budget "..."] [--run RUN_DIR] [--output-level N]
+        [--command "..."] [--budget "..."] [--run RUN_DIR] [--output-level N] [--update-card]
 
 ``--bundle`` copies the checkpoint to recipes/weights/regformer_pp_kitti_sim.safetensors and
 writes the card next to it (config, training command, steps, hours, machine, commit, results,
 the validation learning curve of ``--run``); ``--out-dir`` writes both to another folder.
-``--output-level N`` bundles the weights with the network's ``output_level`` set to N, ``auto``
+``--update-card`` scores the bundled weights and rewrites only the ``evaluation`` of their card
+(the training record stays). Every table has the network's own BEV search alone beside it, on
+the same pairs (``bev_search_alone``, ``network_over_search``). ``--output-level N`` bundles the weights with the network's ``output_level`` set to N, ``auto``
 to the level the validation picks for the run's best checkpoint (``best.json`` of ``--run``).
 """
 
@@ -157,6 +159,9 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=None, help="training steps of the checkpoint (for the card)")
     ap.add_argument("--command", default="", help="the training command (for the card)")
     ap.add_argument("--budget", default="", help="the training budget used (for the card)")
+    ap.add_argument("--update-card", action="store_true",
+                    help="score the bundled weights and rewrite only the evaluation of their card (the training "
+                         "record stays)")
     ap.add_argument("--output-level", default=None, choices=["0", "1", "2", "3", "auto"],
                     help="bundle with this output level; auto: the level the validation of --run picks for its "
                          "best checkpoint (lowest rte_l / 2 m + rre_l / 5 deg in best.json)")
@@ -212,6 +217,13 @@ def main() -> int:
     properties = trained_properties(net, {f: kitti_scan(f) for f in frames})
     results["properties"] = properties
     print(json.dumps(results, indent=2))
+    if args.update_card:
+        card_path = ROOT / "recipes" / "weights" / "regformer_pp_kitti_sim.json"
+        card = json.loads(card_path.read_text())
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
+        card.update(evaluation=results, properties=properties, evaluated_at={"commit": commit, "machine": _machine()})
+        card_path.write_text(json.dumps(card, indent=2) + "\n")
+        print(f"updated {card_path}")
     if args.bundle or args.out_dir is not None:
         folder = args.out_dir if args.out_dir is not None else ROOT / "recipes" / "weights"
         dest = folder / "regformer_pp_kitti_sim.safetensors"
