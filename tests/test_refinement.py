@@ -580,6 +580,24 @@ def test_cost_volume_matches_are_soft_nearest_neighbours():
         assert out.cost.shape == (B, h, w, cv.out_channels)
 
 
+def test_point_matches_in_inference_equal_the_general_path():
+    """Point matches (gain 1) skip the plane in inference: the same correspondences and masses."""
+    src, tgt, _, (q, t) = small_pair(steps=FULL_STEPS)
+    refiner = small_refiner(residual="procrustes")
+    lvl_s, lvl_t = src[0], tgt[0]
+    B, h, w, _ = lvl_s.xyz.shape
+    q0, t0 = offset_pose(q.double(), t.double(), 0.4, 1.0)
+    warped = refiner.warp(lvl_s.xyz, lvl_s.mask, q0.float().expand(B, 4), t0.float().expand(B, 3))
+    pixels = lidarreg.reproject(warped.reshape(B, -1, 3), lvl_t.row_elevation, w).reshape(B, h, w, 2)
+    cv = refiner.cost[0]
+    general = cv(lvl_s, lvl_t, warped, pixels)  # gradients on: the general path
+    with torch.no_grad():
+        fast = cv(lvl_s, lvl_t, warped, pixels)
+    assert torch.equal(fast.has_match, general.has_match) and bool(general.has_match.any())
+    torch.testing.assert_close(fast.corr, general.corr.detach(), rtol=0, atol=1e-5)
+    torch.testing.assert_close(fast.mass, general.mass.detach(), rtol=0, atol=1e-6)
+
+
 def test_cost_volume_matches_lie_on_the_target_plane():
     """With an in-plane gain near 0, a match is the foot of the warped point on the plane of
     its target neighbours: on a planar target the match moves the point along the normal only,

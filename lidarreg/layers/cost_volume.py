@@ -325,6 +325,14 @@ class AttentiveCostVolume(nn.Module):
             nb = nb & (d2.detach() <= self.match_radius ** 2)
         s = masked_softmax(self.match_logit(hk).squeeze(-1) - self.log_beta.exp() * d2, nb, dim=-1)
         c = (s.unsqueeze(-1) * qk).sum(-2)  # the soft match (n, 3)
+        g = self.tangent.clamp(0.0, 1.0)
+        ok = nb.sum(-1) >= 3
+        if not torch.is_grad_enabled() and not torch.compiler.is_compiling() and bool(g >= 1):
+            # point matches in inference: the plane changes nothing (the same values, no eigh)
+            y = torch.where(ok.unsqueeze(-1), c, torch.zeros_like(c))
+            mass = ok.to(c.dtype)
+            has_match = rows.scatter(mass.unsqueeze(-1)).squeeze(-1) > 0
+            return rows.scatter(y), has_match, rows.scatter(mass.unsqueeze(-1)).squeeze(-1)
         with torch.no_grad():  # the plane of the neighbours: normal and planarity
             w = nb.to(torch.float64)
             cnt = w.sum(-1, keepdim=True)
@@ -334,10 +342,8 @@ class AttentiveCostVolume(nn.Module):
             cov = dq.transpose(-1, -2) @ dq / cnt.clamp_min(1).unsqueeze(-1)
             evals, evecs = torch.linalg.eigh(cov)
             normal = evecs[..., 0].to(c.dtype)  # (n, 3)
-            ok = cnt.squeeze(-1) >= 3
             planarity = ((evals[..., 1] - evals[..., 0]) / evals[..., 2].clamp_min(1e-12)).clamp(0, 1)
             planarity = torch.where(evals[..., 2] > 0, planarity, torch.zeros_like(planarity)).to(c.dtype)
-        g = self.tangent.clamp(0.0, 1.0)
         mass = torch.where(ok, g + (1 - g) * planarity, torch.zeros_like(planarity))
         off = c - p
         along = (off * normal).sum(-1, keepdim=True) * normal
