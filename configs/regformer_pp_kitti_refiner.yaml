@@ -5,7 +5,8 @@
 # Starts from the committed weights (backbone, association, OT, pose head and the refiner's cost
 # volumes and upconvs; the correspondence layers start afresh) and trains the refiner only
 # (optim.train_only), from the coarse pose moved by up to 1 m and 2 degrees every step
-# (refine_start_noise). Sized for two CPU cores and trained in chunks (docs/training.md):
+# (refine_start_noise). The matches start on the target's surface (refine_match_tangent 0.05,
+# within refine_match_radius): untrained, they move the searched pose least (docs/refinement.md). Sized for two CPU cores and trained in chunks (docs/training.md):
 #
 #   lidarreg train configs/regformer_pp_kitti_refiner.yaml --max-minutes 60            # first chunk
 #   lidarreg train configs/regformer_pp_kitti_refiner.yaml --resume --max-minutes 60   # every next one
@@ -16,6 +17,8 @@ model:
   name: regformer_pp_kitti_bev_procrustes
   overrides:
     refine_start_noise: [1.0, 2.0]
+    refine_match_tangent: 0.05
+    refine_match_radius: [0.5, 1.0, 2.0]
     output_level: 0
   init: recipes/weights/regformer_pp_kitti_sim.safetensors
   init_partial: true

@@ -522,7 +522,7 @@ class PWCPoseRefiner(nn.Module):
             # 3. attentive cost volume
             cv = self.cost[lv](src, tgt, warped, pixels)
             if self.residual == "procrustes":
-                cv, corr, has_match, mass = cv
+                cv, corr, _, mass = cv  # mass: 0 where a point has no match
             # 4. set upconv of the coarser embedding (source frame); the mask upconv searches
             # the same neighbourhoods
             nbrs = self.upconv[lv].neighbours(prev.xyz, prev.mask, src.xyz, src.mask)
