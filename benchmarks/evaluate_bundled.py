@@ -137,6 +137,10 @@ def attribution(ours: dict, search: dict) -> dict:
     return out
 
 
+def _commit() -> str:
+    return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
+
+
 def _machine() -> str:
     import os
     import platform
@@ -220,7 +224,7 @@ def main() -> int:
     if args.update_card:
         card_path = ROOT / "recipes" / "weights" / "regformer_pp_kitti_sim.json"
         card = json.loads(card_path.read_text())
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
+        commit = _commit()
         card.update(evaluation=results, properties=properties, evaluated_at={"commit": commit, "machine": _machine()})
         card_path.write_text(json.dumps(card, indent=2) + "\n")
         print(f"updated {card_path}")
@@ -229,7 +233,7 @@ def main() -> int:
         dest = folder / "regformer_pp_kitti_sim.safetensors"
         dest.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(args.checkpoint, dest)
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
+        commit = _commit()
         from safetensors import safe_open
 
         with safe_open(str(args.checkpoint), framework="pt") as f:

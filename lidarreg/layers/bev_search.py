@@ -41,7 +41,7 @@ from torch import Tensor, nn
 from lidarreg_ops import shift_overlap
 
 from ..geometry import matrix_to_quat, quat_mul, quat_to_matrix
-from .checks import check_mask, check_tensor
+from .checks import check_cloud_pair, check_mask, check_tensor
 from .ground import ground_plane, level_rotation
 
 __all__ = ["BEVPoseSearch", "BEVSearchOutput", "bev_structure_map", "pad_clouds"]
@@ -331,10 +331,7 @@ class BEVPoseSearch(nn.Module):
     def forward(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
                 q: Tensor) -> BEVSearchOutput:
         """See the class docstring."""
-        check_tensor(src_xyz, "src_xyz", "(B, N, 3)", ndim=3, last=3, floating=True)
-        check_tensor(tgt_xyz, "tgt_xyz", "(B, M, 3)", ndim=3, last=3, floating=True)
-        check_mask(src_mask, "src_mask", src_xyz.shape[:2], dims="(B, N)")
-        check_mask(tgt_mask, "tgt_mask", tgt_xyz.shape[:2], dims="(B, M)")
+        check_cloud_pair(src_xyz, src_mask, tgt_xyz, tgt_mask)
         if q.shape != (src_xyz.shape[0], 4) or tgt_xyz.shape[0] != src_xyz.shape[0]:
             raise ValueError(f"q must be (B, 4) with B = {src_xyz.shape[0]} and the clouds one batch, got q "
                              f"{tuple(q.shape)}, source {tuple(src_xyz.shape)}, target {tuple(tgt_xyz.shape)}")

@@ -24,6 +24,7 @@ from torch import Tensor
 
 __all__ = [
     "Size2",
+    "check_cloud_pair",
     "check_distance",
     "check_image",
     "check_image_mask",
@@ -186,3 +187,12 @@ def to_pair(value: Size2, name: str, *, allow_zero: bool = False, odd: bool = Fa
         bound = "non-negative" if allow_zero else "positive"
         raise ValueError(f"{name} must be {bound}, got {pair}")
     return pair
+
+
+def check_cloud_pair(src_xyz: object, src_mask: object, tgt_xyz: object, tgt_mask: object) -> None:
+    """Require two padded clouds with their masks: xyz (B, N, 3) and (B, M, 3) floating, masks
+    (B, N) and (B, M) bool."""
+    check_tensor(src_xyz, "src_xyz", "(B, N, 3)", ndim=3, last=3, floating=True)
+    check_tensor(tgt_xyz, "tgt_xyz", "(B, M, 3)", ndim=3, last=3, floating=True)
+    check_mask(src_mask, "src_mask", src_xyz.shape[:2], dims="(B, N)")
+    check_mask(tgt_mask, "tgt_mask", tgt_xyz.shape[:2], dims="(B, M)")

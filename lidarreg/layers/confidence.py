@@ -26,7 +26,7 @@ import torch
 from torch import Tensor, nn
 
 from .bev_search import bev_structure_map
-from .checks import check_mask, check_tensor
+from .checks import check_cloud_pair
 
 __all__ = ["DEFAULT_PRIOR", "DEFAULT_THRESHOLD", "PoseConfidence"]
 
@@ -71,10 +71,7 @@ class PoseConfidence(nn.Module):
     def forward(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
                 transform: Tensor) -> Tensor:
         """See the class docstring."""
-        check_tensor(src_xyz, "src_xyz", "(B, N, 3)", ndim=3, last=3, floating=True)
-        check_tensor(tgt_xyz, "tgt_xyz", "(B, M, 3)", ndim=3, last=3, floating=True)
-        check_mask(src_mask, "src_mask", src_xyz.shape[:2], dims="(B, N)")
-        check_mask(tgt_mask, "tgt_mask", tgt_xyz.shape[:2], dims="(B, M)")
+        check_cloud_pair(src_xyz, src_mask, tgt_xyz, tgt_mask)
         B = src_xyz.shape[0]
         if transform.shape != (B, 4, 4) or tgt_xyz.shape[0] != B:
             raise ValueError(f"transform must be (B, 4, 4) with B = {B} and the clouds one batch, got transform "
