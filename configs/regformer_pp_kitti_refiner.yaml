@@ -1,24 +1,22 @@
 # The refiner stage of the bundled weights: RegFormer++ for KITTI whose coarse pose comes from the
-# bird's-eye-view structure search, refined on levels 2, 1, 0 by weighted Procrustes on the cost
-# volumes' learned correspondences (recipe regformer_pp_kitti_bev_procrustes, docs/refinement.md).
+# bird's-eye-view structure search, refined on levels 2, 1, 0 by point-to-plane steps on the cost
+# volumes' learned correspondences, with the planes fitted to the dense target image and robust
+# weights (recipe regformer_pp_kitti_bev_planes, docs/refinement.md).
 #
 # Starts from the committed weights (backbone, association, OT, pose head and the refiner's cost
 # volumes and upconvs; the correspondence layers start afresh) and trains the refiner only
 # (optim.train_only), from the coarse pose moved by up to 1 m and 2 degrees every step
-# (refine_start_noise). The matches start on the target's surface (refine_match_tangent 0.05,
-# within refine_match_radius): untrained, they move the searched pose least (docs/refinement.md). Sized for two CPU cores and trained in chunks (docs/training.md):
+# (refine_start_noise). Sized for two CPU cores and trained in chunks (docs/training.md):
 #
 #   lidarreg train configs/regformer_pp_kitti_refiner.yaml --max-minutes 60            # first chunk
 #   lidarreg train configs/regformer_pp_kitti_refiner.yaml --resume --max-minutes 60   # every next one
 #
-# Validation on ten held-out drives (seeds 2000-2009, 80 pairs) every 100 steps keeps the best
+# Validation on ten held-out drives (seeds 2000-2009, 80 pairs) every 50 steps keeps the best
 # model in <dir>/best.safetensors; its levels' errors choose the output level.
 model:
-  name: regformer_pp_kitti_bev_procrustes
+  name: regformer_pp_kitti_bev_planes
   overrides:
     refine_start_noise: [1.0, 2.0]
-    refine_match_tangent: 0.05
-    refine_match_radius: [0.5, 1.0, 2.0]
     output_level: 0
   init: recipes/weights/regformer_pp_kitti_sim.safetensors
   init_partial: true
@@ -78,7 +76,7 @@ checkpoint:
   keep: 2
   export: regformer_pp_kitti_refiner.safetensors
 validation:
-  every: 100
+  every: 50
   seeds: [2000, 2001, 2002, 2003, 2004, 2005, 2006, 2007, 2008, 2009]
   gap: 10
   pairs_per_seed: 4

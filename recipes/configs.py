@@ -121,6 +121,15 @@ class RegFormerConfig:
     refine_match_tangent: float = 1.0
     """Procrustes residual: the initial in-plane gain of the matches (1: point-to-point, near 0:
     point-to-plane; docs/refinement.md)."""
+    refine_solver: str = "kabsch"
+    """Procrustes residual: ``kabsch`` (weighted Procrustes on the matches) or ``point_to_plane``
+    (one damped Gauss-Newton step on the matches' planes; docs/refinement.md)."""
+    refine_robust_scale: Optional[tuple[float, float, float]] = None
+    """Procrustes residual: initial scale (metres, levels 0, 1, 2) of the robust weights on the
+    matches' distances to their planes (None: none)."""
+    refine_planes: str = "neighbours"
+    """Procrustes residual: the matches' planes from the target ``neighbours`` at each level, or
+    fitted to the dense ``input`` image the target level was sampled from."""
     refine_start_noise: tuple[float, float] = (0.0, 0.0)
     """Training only: the refiner starts from the coarse pose moved by a random offset of up to
     this many metres (x, y; a quarter of it in z) and degrees (yaw; a third of it in roll and
@@ -156,6 +165,10 @@ class RegFormerConfig:
             raise ValueError(f"pose_head must be 'regression' or 'procrustes', got {self.pose_head!r}")
         if self.refine_residual not in ("regression", "procrustes"):
             raise ValueError(f"refine_residual must be 'regression' or 'procrustes', got {self.refine_residual!r}")
+        if self.refine_solver not in ("kabsch", "point_to_plane"):
+            raise ValueError(f"refine_solver must be 'kabsch' or 'point_to_plane', got {self.refine_solver!r}")
+        if self.refine_planes not in ("neighbours", "input"):
+            raise ValueError(f"refine_planes must be 'neighbours' or 'input', got {self.refine_planes!r}")
         if self.coarse_pose not in ("head", "bev_search"):
             raise ValueError(f"coarse_pose must be 'head' or 'bev_search', got {self.coarse_pose!r}")
         if len(self.refine_start_noise) != 2 or min(self.refine_start_noise) < 0:

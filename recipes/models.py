@@ -62,6 +62,9 @@ _KABSCH = "not in the paper: initial pose by weighted Procrustes (docs/procruste
 _BEV = "not in the paper: coarse yaw and translation by BEV structure search (docs/bev_search.md)"
 _BEV_MATCH = ("not in the paper: coarse pose by BEV structure search (docs/bev_search.md), refined by weighted "
               "Procrustes on the cost volumes' learned correspondences (docs/refinement.md)")
+_BEV_PLANES = ("not in the paper: coarse pose by BEV structure search (docs/bev_search.md), refined by point-to-plane "
+               "steps on the cost volumes' learned correspondences, planes from the dense target, robust weights "
+               "(docs/refinement.md)")
 
 #: the networks with a coarse pose that is not the paper's:
 #: (name, base, description, reference, config changes)
@@ -77,6 +80,12 @@ VARIANTS = [
     ("regformer_pp_kitti_bev_procrustes", regformer_pp_kitti,
      "RegFormer++ for KITTI, coarse pose by BEV structure search, refined by learned correspondences", _BEV_MATCH,
      dict(coarse_pose="bev_search", refine_residual="procrustes")),
+    ("regformer_pp_kitti_bev_planes", regformer_pp_kitti,
+     "RegFormer++ for KITTI, coarse pose by BEV structure search, refined by point-to-plane steps on learned "
+     "correspondences", _BEV_PLANES,
+     dict(coarse_pose="bev_search", refine_residual="procrustes", refine_solver="point_to_plane",
+          refine_planes="input", refine_robust_scale=(0.15, 0.3, 0.6), refine_match_radius=(0.5, 1.0, 2.0),
+          refine_match_tangent=0.05)),
     ("regformer_kitti_bev", regformer_kitti,
      "RegFormer for KITTI, coarse yaw and translation by BEV structure search", _BEV, dict(coarse_pose="bev_search")),
     ("regformer_pp_nuscenes_bev", regformer_pp_nuscenes,

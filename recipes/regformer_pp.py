@@ -78,7 +78,8 @@ class RegFormer(RegistrationModel, nn.Module):
         self.refiner = PWCPoseRefiner(
             (ch[0], ch[1], ch[2], me_channels), windows_target=c.refine_windows, k_target=c.refine_k_target,
             head_mlp=c.head_mlp, detach_pose=c.refine_detach_pose, residual=c.refine_residual,
-            match_radius=c.refine_match_radius, match_tangent=c.refine_match_tangent, backend=c.ops_backend,
+            match_radius=c.refine_match_radius, match_tangent=c.refine_match_tangent, solver=c.refine_solver,
+            robust_scale=c.refine_robust_scale, planes=c.refine_planes, backend=c.ops_backend,
         )
         self.confidence = PoseConfidence(cell=c.bev_cell, extent=c.bev_extent, min_height=c.bev_min_height)
         self.criterion = RegistrationLoss(alpha=c.loss_alpha, k_t_init=c.loss_k_t, k_r_init=c.loss_k_r,
@@ -180,8 +181,9 @@ class RegFormer(RegistrationModel, nn.Module):
             q_start, t_start = _perturb(q3, t3_, *self.config.refine_start_noise)
         # in inference the levels finer than the output level are not computed
         stop = 0 if self.training else self.config.output_level
+        dense = (tgt_xyz.to(dtype), tgt_mask) if self.config.refine_planes == "input" else None
         refined = self.refiner(list(src[:3]), list(tgt[:3]), coarse, q_start, t_start, coarse_logits=logits_img,
-                               stop_level=stop)
+                               stop_level=stop, target_image=dense)
         poses = list(refined.poses)
         poses[3] = (q3, t3_)  # the level-3 loss sees the coarse pose itself
         transforms = [se3_from_qt(q, t) for q, t in poses]

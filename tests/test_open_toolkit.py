@@ -227,7 +227,7 @@ def test_register_model_forms_and_wildcards():
 def test_every_recipe_is_a_builder_and_overrides_work():
     assert set(recipes.list_models("regformer_pp_kitti*")) >= {"regformer_pp_kitti", "regformer_pp_kitti_kabsch",
                                                                 "regformer_pp_kitti_bev", "regformer_pp_kitti_no_ot"}
-    assert len(recipes.list_models("regformer*")) == 26
+    assert len(recipes.list_models("regformer*")) == 27
     model = recipes.models.regformer_kitti(ot_iters=3, sensor="vlp16")  # the builder itself
     assert isinstance(model, recipes.RegFormer) and model.config.feature_ot is False
     spec = model.checkpoint_spec()  # built without create_model: the recipe is found from the config

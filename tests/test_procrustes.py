@@ -169,3 +169,91 @@ def test_kabsch_recipes_build_and_register():
         T = model.register(pts, pts)
         assert T.shape == (4, 4) and torch.isfinite(T).all()
         assert math.isclose(float(torch.det(T[:3, :3])), 1.0, abs_tol=1e-4)
+
+
+# ------------------------------------------------------------------ point-to-plane step
+def _planar_matches(B: int = 2, N: int = 400, seed: int = 0):
+    """Points on three orthogonal families of planes, their normals, and matches on the planes
+    after a small known motion (R, t): ``tgt_i = R src_i + t + (in-plane offset)``."""
+    g = torch.Generator().manual_seed(seed)
+    src = 10 * torch.randn(B, N, 3, generator=g, dtype=torch.float64)
+    axis = torch.randint(0, 3, (B, N), generator=g)
+    normal = torch.nn.functional.one_hot(axis, 3).double()
+    from lidarreg.layers.procrustes import _so3_exp
+
+    R = _so3_exp(torch.tensor([[0.01, -0.02, 0.03]] * B, dtype=torch.float64))
+    t = torch.tensor([[0.3, -0.2, 0.1]] * B, dtype=torch.float64)
+    moved = src @ R.transpose(1, 2) + t[:, None]
+    n_moved = normal @ R.transpose(1, 2)
+    slide = torch.randn(B, N, 3, generator=g, dtype=torch.float64)
+    slide = slide - (slide * n_moved).sum(-1, keepdim=True) * n_moved  # in the plane
+    return src, moved + slide, n_moved, R, t
+
+
+def test_point_to_plane_step_converges_on_planes():
+    """Matches slid anywhere in their planes: Gauss-Newton steps land on the true motion (the
+    in-plane slide, which pulls Kabsch off, pulls nothing here)."""
+    from lidarreg.layers.procrustes import point_to_plane_step
+
+    src, tgt, n, R, t = _planar_matches()
+    R1, t1 = point_to_plane_step(src, tgt, n)
+    assert float(rre_deg(R1, R).max()) < 0.05 and float((t1 - t).norm(dim=-1).max()) < 0.01
+    x = src @ R1.transpose(1, 2) + t1[:, None]
+    R2, t2 = point_to_plane_step(x, tgt, n)
+    Rt, tt = R2 @ R1, (R2 @ t1[..., None]).squeeze(-1) + t2
+    assert float(rre_deg(Rt, R).max()) < 1e-3 and float((tt - t).norm(dim=-1).max()) < 2e-4
+    Rk, tk = weighted_procrustes(src, tgt)
+    assert float((tk - t).norm(dim=-1).min()) > 0.05  # the slide moves the point-to-point solve
+
+
+def test_point_to_plane_step_degenerate_and_bad_input():
+    """A corridor (only walls facing y and a floor): no motion along x, where no plane constrains;
+    zero weights give the identity; shapes and negative weights are named."""
+    from lidarreg.layers.procrustes import point_to_plane_step
+
+    g = torch.Generator().manual_seed(1)
+    src = 10 * torch.randn(1, 300, 3, generator=g, dtype=torch.float64)
+    n = torch.zeros(1, 300, 3, dtype=torch.float64)
+    n[0, :150, 1] = 1.0
+    n[0, 150:, 2] = 1.0
+    tgt = src + torch.tensor([2.0, 0.1, 0.05], dtype=torch.float64)  # 2 m along the corridor
+    R, t = point_to_plane_step(src, tgt, n)
+    assert abs(float(t[0, 0])) < 1e-3 and abs(float(t[0, 1]) - 0.1) < 1e-3 and abs(float(t[0, 2]) - 0.05) < 1e-3
+    R0, t0 = point_to_plane_step(src, tgt, n, torch.zeros(1, 300, dtype=torch.float64))
+    assert torch.equal(R0, torch.eye(3, dtype=torch.float64)[None]) and float(t0.abs().max()) == 0
+    with pytest.raises(ValueError, match="normal"):
+        point_to_plane_step(src, tgt, n[..., :2])
+    with pytest.raises(ValueError, match="non-negative"):
+        point_to_plane_step(src, tgt, n, -torch.ones(1, 300, dtype=torch.float64))
+
+
+def test_point_to_plane_step_gradcheck():
+    from lidarreg.layers.procrustes import point_to_plane_step
+
+    src, tgt, n, _, _ = _planar_matches(B=1, N=12, seed=3)
+    w = torch.rand(1, 12, dtype=torch.float64, generator=torch.Generator().manual_seed(4)) + 0.1
+    src.requires_grad_(True)
+    tgt.requires_grad_(True)
+    w.requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda a, b, c: point_to_plane_step(a, b, n, c), (src, tgt, w))
+
+
+def test_head_robust_weights_ignore_matches_off_their_planes():
+    """A fifth of the matches 2 m off their planes: the robust point-to-plane head lands within
+    5 cm of the motion in one step; without robust weights it is pulled 10 times farther off; a missing normal is named."""
+    src, tgt, n, R, t = _planar_matches(B=1, N=500, seed=5)
+    tgt = tgt.clone()
+    tgt[:, :100] += 2.0 * n[:, :100]
+    mask = torch.ones(1, 500, dtype=torch.bool)
+    me = torch.zeros(1, 500, 8, dtype=torch.float64)
+    results = {}
+    for robust in (None, 0.1):
+        head = ProcrustesPoseHead(8, 0, (8,), solver="point_to_plane", robust_scale=robust).double()
+        q1, t1 = head(me, None, mask, src, tgt, normal=n)
+        results[robust] = float((t1.detach() - t).norm())
+    assert results[0.1] < 0.05 and results[None] > 10 * results[0.1], results
+    head = ProcrustesPoseHead(8, 0, (8,), solver="point_to_plane").double()
+    with pytest.raises(ValueError, match="normal"):
+        head(me, None, mask, src, tgt)
+    with pytest.raises(ValueError, match="solver"):
+        ProcrustesPoseHead(8, 0, (8,), solver="gicp")

@@ -81,12 +81,14 @@ class CostVolumeOutput(NamedTuple):
             zero where ``has_match`` is False.
         has_match: (B, h, w) bool: valid source pixels with at least 3 target neighbours.
         mass: (B, h, w) the planarity of each match's neighbourhood in [0, 1] (0 without a match).
+        normal: (B, h, w, 3) the unit normal of each match's plane (0 without a match), or None.
     """
 
     cost: Tensor
     corr: Tensor
     has_match: Tensor
     mass: Tensor
+    normal: Tensor | None = None
 
 
 class AttentiveCostVolume(nn.Module):
@@ -148,6 +150,15 @@ class AttentiveCostVolume(nn.Module):
         match_radius: target neighbours farther than this (metres) from ``p_i`` take no part in
             its match (None: all ``k_target``).
         match_tangent: the initial in-plane gain ``g``, in (0, 1].
+        match_normals: always fit the planes (in inference with ``g = 1`` too, where the
+            matches do not need them), for a head that reads the normals.
+
+            The plane of a match can also come from outside: ``forward(..., target_planes=
+            (normal, planarity))`` gives every target pixel a plane (e.g.
+            :func:`lidarreg.layers.surfels.block_planes`, fitted to the dense image the level
+            was sampled from); a match then takes the soft-match average of its neighbours'
+            normals (signs aligned with the nearest's) and planarities, and needs one
+            neighbour instead of 3.
         wrap: wrap windows around the azimuth seam (360-degree scans).
         backend: backend of :func:`lidarreg_ops.window_select_k`.
 
@@ -157,11 +168,14 @@ class AttentiveCostVolume(nn.Module):
         warped_xyz: (B, h, w, 3) source points in the target frame.
         pixels: (B, h, w, 2) int64 (row, col) of the warped points in the target image,
             (-1, -1) for points that cannot be re-projected (they find nothing).
+        target_planes: optional ``(normal (B, H, W, 3), planarity (B, H, W))`` of the target
+            pixels (``matches=True`` only).
         Returns (B, h, w, ``mlp1[-1]``), zero at invalid source pixels. With
         ``matches=True``: :class:`CostVolumeOutput` ``(cost, corr (B, h, w, 3) the
         correspondences y_i in the target frame, has_match (B, h, w) bool, mass (B, h, w)
-        the planarity of each match)``; ``corr`` and ``mass`` are 0 where ``has_match`` is
-        False (invalid sources, or fewer than 3 target neighbours).
+        the planarity of each match, normal (B, h, w, 3))``; ``corr``, ``mass`` and
+        ``normal`` are 0 where ``has_match`` is False (invalid sources, or fewer than 3
+        target neighbours; 1 with ``target_planes``).
     """
 
     def __init__(
@@ -180,6 +194,7 @@ class AttentiveCostVolume(nn.Module):
         match_beta: float = 2.0,
         match_tangent: float = 1.0,
         match_radius: float | None = None,
+        match_normals: bool = False,
         wrap: bool = True,
         backend: str | None = None,
         negative_slope: float = 0.1,
@@ -220,6 +235,7 @@ class AttentiveCostVolume(nn.Module):
             self.log_beta = nn.Parameter(torch.tensor(math.log(float(match_beta))))
             self.match_radius = check_distance(match_radius, "match_radius")
             self.tangent = nn.Parameter(torch.tensor(float(match_tangent)))
+            self.match_normals = bool(match_normals)
             with torch.no_grad():  # an untrained match: the distance-weighted nearest points
                 self.match_logit.weight.zero_()
                 self.match_logit.bias.zero_()
@@ -273,8 +289,17 @@ class AttentiveCostVolume(nn.Module):
         return window_select_k(ref, pixels.clamp(min=0), query, kernel=self.kernel_target, k=self.k_target,
                                max_dist=None, wrap=self.wrap, backend=self.backend)
 
-    def forward(self, source: PyramidLevel, target: PyramidLevel, warped_xyz: Tensor, pixels: Tensor) -> Tensor:
+    def forward(self, source: PyramidLevel, target: PyramidLevel, warped_xyz: Tensor, pixels: Tensor,
+                target_planes: tuple[Tensor, Tensor] | None = None) -> Tensor:
         self._check(source, target, warped_xyz, pixels)
+        if target_planes is not None:
+            if not self.matches:
+                raise ValueError("target_planes needs matches=True")
+            normal, planarity = target_planes
+            check_tensor(normal, "target_planes[0] (normal)", f"{tuple(target.xyz.shape)}", ndim=4, last=3)
+            if normal.shape != target.xyz.shape or planarity.shape != target.mask.shape:
+                raise ValueError(f"target_planes must be (normal {tuple(target.xyz.shape)}, planarity "
+                                 f"{tuple(target.mask.shape)}), got {tuple(normal.shape)}, {tuple(planarity.shape)}")
         valid = source.mask
         B, h, w, _ = source.xyz.shape
         n_target = target.xyz.shape[1] * target.xyz.shape[2]
@@ -298,7 +323,11 @@ class AttentiveCostVolume(nn.Module):
         a = masked_softmax(self.attn_a(torch.cat([self.enc_a(e), hk], -1)), (idx_t >= 0).unsqueeze(-1), dim=-2)
         cost = rows.scatter((a * hk).sum(-2))  # (B, h, w, C)
         if self.matches:
-            corr, has_match, mass = self._matches(pw_v, qk, hk, e[..., 9] ** 2, idx_t >= 0, rows)
+            planes = None
+            if target_planes is not None:  # the planes of the neighbours, (n, kt, 3) and (n, kt)
+                planes = (rows.gather(zero_invalid(target_planes[0], target.mask), idx_t),
+                          rows.gather(zero_invalid(target_planes[1].unsqueeze(-1), target.mask), idx_t).squeeze(-1))
+            corr, has_match, mass, normal = self._matches(pw_v, qk, hk, e[..., 9] ** 2, idx_t >= 0, rows, planes)
 
         # (b) patch-to-patch: aggregate the costs of the source neighbours
         xs = zero_invalid(source.xyz, valid)
@@ -314,43 +343,57 @@ class AttentiveCostVolume(nn.Module):
         b = masked_softmax(self.attn_b(torch.cat([self.enc_b(e), fi, cj], -1)), (idx_s >= 0).unsqueeze(-1), dim=-2)
         out = rows.scatter((b * cj).sum(-2))
         if self.matches:
-            return CostVolumeOutput(out, corr, has_match, mass)
+            return CostVolumeOutput(out, corr, has_match, mass, normal)
         return out
 
-    def _matches(self, p: Tensor, qk: Tensor, hk: Tensor, d2: Tensor, nb: Tensor, rows: ValidRows):
+    def _matches(self, p: Tensor, qk: Tensor, hk: Tensor, d2: Tensor, nb: Tensor, rows: ValidRows,
+                 planes: tuple[Tensor, Tensor] | None = None):
         """The correspondences of the valid source rows: p (n, 3), their neighbours qk (n, k, 3),
-        features hk (n, k, C), squared distances d2 (n, k), validity nb (n, k) -> corr (B, h, w, 3),
-        has_match (B, h, w), mass (B, h, w) (see ``matches`` in the class docstring)."""
+        features hk (n, k, C), squared distances d2 (n, k), validity nb (n, k), optionally the
+        neighbours' planes (normals (n, k, 3), planarities (n, k)) -> corr (B, h, w, 3),
+        has_match (B, h, w), mass (B, h, w), normal (B, h, w, 3) (see ``matches`` in the class
+        docstring)."""
         if self.match_radius is not None:
             nb = nb & (d2.detach() <= self.match_radius ** 2)
         s = masked_softmax(self.match_logit(hk).squeeze(-1) - self.log_beta.exp() * d2, nb, dim=-1)
         c = (s.unsqueeze(-1) * qk).sum(-2)  # the soft match (n, 3)
         g = self.tangent.clamp(0.0, 1.0)
-        ok = nb.sum(-1) >= 3
-        if not torch.is_grad_enabled() and not torch.compiler.is_compiling() and bool(g >= 1):
-            # point matches in inference: the plane changes nothing (the same values, no eigh)
-            y = torch.where(ok.unsqueeze(-1), c, torch.zeros_like(c))
-            mass = ok.to(c.dtype)
-            has_match = rows.scatter(mass.unsqueeze(-1)).squeeze(-1) > 0
-            return rows.scatter(y), has_match, rows.scatter(mass.unsqueeze(-1)).squeeze(-1)
-        with torch.no_grad():  # the plane of the neighbours: normal and planarity
-            w = nb.to(torch.float64)
-            cnt = w.sum(-1, keepdim=True)
-            q64 = qk.detach().double()
-            mean = (w.unsqueeze(-1) * q64).sum(-2) / cnt.clamp_min(1)
-            dq = (q64 - mean.unsqueeze(-2)) * w.unsqueeze(-1)
-            cov = dq.transpose(-1, -2) @ dq / cnt.clamp_min(1).unsqueeze(-1)
-            evals, evecs = torch.linalg.eigh(cov)
-            normal = evecs[..., 0].to(c.dtype)  # (n, 3)
-            planarity = ((evals[..., 1] - evals[..., 0]) / evals[..., 2].clamp_min(1e-12)).clamp(0, 1)
-            planarity = torch.where(evals[..., 2] > 0, planarity, torch.zeros_like(planarity)).to(c.dtype)
+        if planes is not None:  # the neighbours' own planes, soft-averaged
+            ok = nb.any(-1)
+            with torch.no_grad():
+                nk = planes[0]
+                flip = (nk * nk[:, :1]).sum(-1, keepdim=True) < 0
+                normal = F.normalize((s.detach().unsqueeze(-1) * torch.where(flip, -nk, nk)).sum(-2), dim=-1)
+                planarity = (s.detach() * planes[1]).sum(-1)
+        else:
+            ok = nb.sum(-1) >= 3
+            if (not self.match_normals and not torch.is_grad_enabled() and not torch.compiler.is_compiling()
+                    and bool(g >= 1)):
+                # point matches in inference: the plane changes nothing (the same values, no eigh)
+                y = torch.where(ok.unsqueeze(-1), c, torch.zeros_like(c))
+                mass = ok.to(c.dtype)
+                has_match = rows.scatter(mass.unsqueeze(-1)).squeeze(-1) > 0
+                return rows.scatter(y), has_match, rows.scatter(mass.unsqueeze(-1)).squeeze(-1), None
+            with torch.no_grad():  # the plane of the neighbours: normal and planarity
+                w = nb.to(torch.float64)
+                cnt = w.sum(-1, keepdim=True)
+                q64 = qk.detach().double()
+                mean = (w.unsqueeze(-1) * q64).sum(-2) / cnt.clamp_min(1)
+                dq = (q64 - mean.unsqueeze(-2)) * w.unsqueeze(-1)
+                cov = dq.transpose(-1, -2) @ dq / cnt.clamp_min(1).unsqueeze(-1)
+                evals, evecs = torch.linalg.eigh(cov)
+                normal = evecs[..., 0].to(c.dtype)  # (n, 3)
+                planarity = ((evals[..., 1] - evals[..., 0]) / evals[..., 2].clamp_min(1e-12)).clamp(0, 1)
+                planarity = torch.where(evals[..., 2] > 0, planarity, torch.zeros_like(planarity)).to(c.dtype)
         mass = torch.where(ok, g + (1 - g) * planarity, torch.zeros_like(planarity))
         off = c - p
         along = (off * normal).sum(-1, keepdim=True) * normal
         y = p + along + g * (off - along)
         y = torch.where(ok.unsqueeze(-1), y, torch.zeros_like(y))
+        normal = torch.where(ok.unsqueeze(-1), normal, torch.zeros_like(normal))
         has_match = rows.scatter(ok.unsqueeze(-1).to(c.dtype)).squeeze(-1) > 0
-        return rows.scatter(y), has_match, rows.scatter(mass.unsqueeze(-1)).squeeze(-1)
+        return (rows.scatter(y), has_match, rows.scatter(mass.unsqueeze(-1)).squeeze(-1),
+                rows.scatter(normal))
 
 
 # --------------------------------------------------------------------------- #

@@ -23,6 +23,7 @@ identity. This head is not in the paper (``docs/procrustes.md``).
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
@@ -31,7 +32,10 @@ from torch import Tensor, nn
 from ..geometry import matrix_to_quat
 from .helpers import make_mlp, masked_softmax
 
-__all__ = ["ProcrustesPoseHead", "soft_correspondences", "weighted_procrustes"]
+__all__ = ["SOLVERS", "ProcrustesPoseHead", "point_to_plane_step", "soft_correspondences", "weighted_procrustes"]
+
+#: the ways :class:`ProcrustesPoseHead` solves for the pose (``solver=...``)
+SOLVERS = ("kabsch", "point_to_plane")
 
 
 class _StableSVD(torch.autograd.Function):
@@ -135,6 +139,82 @@ def weighted_procrustes(src: Tensor, tgt: Tensor, weight: Tensor | None = None, 
     return R.to(out_dtype), t.to(out_dtype)
 
 
+def point_to_plane_step(src: Tensor, tgt: Tensor, normal: Tensor, weight: Tensor | None = None, *,
+                        damping: float = 1e-4, eps: float = 1e-9) -> tuple[Tensor, Tensor]:
+    """One Gauss-Newton step of weighted point-to-plane alignment.
+
+    Minimises ``sum_i w_i (n_i . (R src_i + t - tgt_i))^2`` linearised at ``R = I``
+    (``R src ≈ src + omega x src``), solved for ``(omega, t)`` and mapped back with the
+    exponential map, so ``R`` is a proper rotation::
+
+        J_i = [src_i x n_i, n_i],   r_i = n_i . (tgt_i - src_i)
+        (sum_i w_i J_i^T J_i + lambda I) [omega; t] = sum_i w_i r_i J_i^T
+
+    with the weights normalised to sum 1 and the Levenberg damping ``lambda = damping *
+    trace / 6`` (directions no plane constrains, a corridor's length, do not move).
+    Differentiable in ``src``, ``tgt`` and ``weight`` (the normals are constants).
+
+    Args:
+        src: (B, N, 3) points.
+        tgt: (B, N, 3) points on their planes (matches).
+        normal: (B, N, 3) unit normals of the planes (sign arbitrary).
+        weight: (B, N) non-negative weights (None: uniform); an element whose weights sum
+            to (almost) zero gets the identity.
+        damping: relative Levenberg damping (>= 0).
+        eps: weight sum below which a batch element counts as empty.
+
+    Returns:
+        R (B, 3, 3), t (B, 3) in the inputs' dtype (solved in float64).
+    """
+    for name, x in (("src", src), ("tgt", tgt), ("normal", normal)):
+        if not isinstance(x, Tensor) or not x.is_floating_point() or x.ndim != 3 or x.shape[-1] != 3:
+            raise ValueError(f"{name} must be a floating tensor of shape (B, N, 3), got "
+                             f"{tuple(getattr(x, 'shape', ())) or type(x).__name__}")
+    if not (src.shape == tgt.shape == normal.shape):
+        raise ValueError(f"src, tgt and normal must have the same shape (B, N, 3), got {tuple(src.shape)}, "
+                         f"{tuple(tgt.shape)} and {tuple(normal.shape)}")
+    B, N, _ = src.shape
+    if weight is None:
+        weight = torch.ones(B, N, dtype=src.dtype, device=src.device)
+    if not isinstance(weight, Tensor) or weight.shape != (B, N):
+        raise ValueError(f"weight must be a tensor of shape ({B}, {N}), got "
+                         f"{tuple(getattr(weight, 'shape', ())) or type(weight).__name__}")
+    if not damping >= 0:
+        raise ValueError(f"damping must be >= 0, got {damping!r}")
+    out_dtype = src.dtype
+    x, y, n, w = src.double(), tgt.double(), normal.detach().double(), weight.double()
+    if not torch.compiler.is_compiling() and bool((w < 0).any()):
+        raise ValueError("weight must be non-negative")
+    total = w.sum(-1, keepdim=True)
+    has = total > eps
+    w = torch.where(has, w / torch.where(has, total, torch.ones_like(total)), torch.zeros_like(w))
+    r = ((y - x) * n).sum(-1)  # (B, N)
+    J = torch.cat([torch.cross(x, n, dim=-1), n], -1)  # (B, N, 6)
+    A = (J * w.unsqueeze(-1)).transpose(1, 2) @ J
+    eye6 = torch.eye(6, dtype=A.dtype, device=A.device)
+    lam = damping * torch.diagonal(A, dim1=-2, dim2=-1).sum(-1) / 6 + 1e-12
+    A = A + lam[:, None, None] * eye6
+    b = (J * (w * r).unsqueeze(-1)).sum(1)
+    xi = torch.linalg.solve(A, b.unsqueeze(-1)).squeeze(-1)
+    xi = torch.where(has, xi, torch.zeros_like(xi))
+    R = _so3_exp(xi[:, :3])
+    return R.to(out_dtype), xi[:, 3:].to(out_dtype)
+
+
+def _so3_exp(omega: Tensor) -> Tensor:
+    """Rodrigues: (B, 3) axis-angle -> (B, 3, 3) rotation (finite gradient at 0)."""
+    theta2 = (omega * omega).sum(-1)
+    small = theta2 < 1e-12
+    theta = torch.sqrt(torch.where(small, torch.ones_like(theta2), theta2))
+    a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / torch.where(small, torch.ones_like(theta2), theta2))
+    zero = torch.zeros_like(omega[:, 0])
+    K = torch.stack([zero, -omega[:, 2], omega[:, 1], omega[:, 2], zero, -omega[:, 0],
+                     -omega[:, 1], omega[:, 0], zero], -1).reshape(-1, 3, 3)
+    eye = torch.eye(3, dtype=omega.dtype, device=omega.device).expand_as(K)
+    return eye + a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
 def soft_correspondences(plan: Tensor, tgt_xyz: Tensor) -> tuple[Tensor, Tensor]:
     """Soft matches and their mass from a (transport or attention) plan.
 
@@ -169,25 +249,46 @@ class ProcrustesPoseHead(nn.Module):
     * ``R, t = weighted_procrustes(x, y, c, prior=exp(log_prior))``, ``q = quat(R)``: a learned
       pull towards the identity rotation (initially 1 m^2) keeps the pose of uninformative
       correspondences (an untrained network's nearly uniform plan) near the identity.
+      With ``solver="point_to_plane"`` (matches that lie on planes with known normals, as the
+      refiner's): one damped Gauss-Newton step of point-to-plane alignment instead
+      (:func:`point_to_plane_step`), which moves along every constrained direction at once.
+    * with ``robust_scale`` (metres): each confidence is multiplied by the Geman-McClure weight
+      ``(1 + (r_i / sigma)^2)^-2`` of its residual along the normal ``r_i = n_i . (y_i -
+      x_i)`` (no gradient through ``r_i``), with a learned ``sigma = exp(log_sigma)``: matches
+      far off their plane (occlusions, moving objects, wrong neighbours) weigh little.
 
     Args:
         me_channels: channels of the motion embedding ``ME``.
         feat_channels: channels of the per-point features ``F`` (0 for none).
         mlp: widths of the logit MLP; the last must equal ``me_channels``.
         negative_slope: LeakyReLU slope.
+        solver: ``"kabsch"`` or ``"point_to_plane"`` (:data:`SOLVERS`; the latter needs
+            ``normal`` in ``forward``).
+        robust_scale: initial ``sigma`` of the robust weights (metres; needs ``normal``), or
+            None for none.
 
     Shapes (``forward``):
         me (B, N, C_me); feat (B, N, C_f) or None; mask (B, N) bool;
         src_xyz (B, N, 3) the source points; corr (B, N, 3) their soft matches in the
-        target frame; mass (B, N) the mass of each match (None: 1 at valid points).
+        target frame; mass (B, N) the mass of each match (None: 1 at valid points);
+        normal (B, N, 3) the normals of the matches' planes (for ``solver="point_to_plane"``
+        and ``robust_scale``).
         Returns q (B, 4) unit (w, x, y, z) with w >= 0, t (B, 3); with
         ``return_logits=True`` also the logits (B, N, C_me), 0 at invalid points, and
         with ``return_weights=True`` the confidences (B, N) last.
     """
 
     def __init__(self, me_channels: int, feat_channels: int, mlp: Sequence[int] = (128, 64), *,
-                 negative_slope: float = 0.1) -> None:
+                 negative_slope: float = 0.1, solver: str = "kabsch", robust_scale: float | None = None) -> None:
         super().__init__()
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {', '.join(map(repr, SOLVERS))}, got {solver!r}")
+        if robust_scale is not None and not (isinstance(robust_scale, (int, float)) and robust_scale > 0):
+            raise ValueError(f"robust_scale must be a positive number (metres) or None, got {robust_scale!r}")
+        self.solver = solver
+        self.robust = robust_scale is not None
+        if self.robust:
+            self.log_sigma = nn.Parameter(torch.tensor(math.log(float(robust_scale))))
         widths = tuple(int(v) for v in mlp)
         if not widths or widths[-1] != me_channels:
             raise ValueError(f"mlp must end with me_channels={me_channels}, got mlp={widths}")
@@ -203,10 +304,12 @@ class ProcrustesPoseHead(nn.Module):
             self.confidence.bias.zero_()
 
     def extra_repr(self) -> str:
-        return f"me_channels={self.me_channels}, feat_channels={self.feat_channels}"
+        return (f"me_channels={self.me_channels}, feat_channels={self.feat_channels}, solver={self.solver!r}, "
+                f"robust={self.robust}")
 
     def forward(self, me: Tensor, feat: Tensor | None, mask: Tensor, src_xyz: Tensor, corr: Tensor,
-                mass: Tensor | None = None, *, return_logits: bool = False, return_weights: bool = False):
+                mass: Tensor | None = None, *, normal: Tensor | None = None, return_logits: bool = False,
+                return_weights: bool = False):
         if me.ndim != 3 or me.shape[-1] != self.me_channels:
             raise ValueError(f"me must have shape (B, N, {self.me_channels}), got {tuple(me.shape)}")
         B, N, _ = me.shape
@@ -230,8 +333,17 @@ class ProcrustesPoseHead(nn.Module):
         conf = masked_softmax(self.confidence(normed).squeeze(-1).float(), mask, dim=1)
         if mass is not None:
             conf = conf * mass.to(conf.dtype).clamp_min(0)
-        R, t = weighted_procrustes(src_xyz.float(), corr.float(), torch.where(mask, conf, 0.0),
-                                   prior=self.log_prior.exp())
+        if (self.solver == "point_to_plane" or self.robust) and (normal is None or normal.shape != (B, N, 3)):
+            raise ValueError(f"normal of shape ({B}, {N}, 3) is needed (solver={self.solver!r}, robust={self.robust}), "
+                             f"got {None if normal is None else tuple(normal.shape)}")
+        if self.robust:
+            r = ((corr - src_xyz) * normal).sum(-1).detach().float() / self.log_sigma.exp()
+            conf = conf / (1 + r * r) ** 2
+        conf = torch.where(mask, conf, 0.0)
+        if self.solver == "point_to_plane":
+            R, t = point_to_plane_step(src_xyz.float(), corr.float(), normal.float(), conf)
+        else:
+            R, t = weighted_procrustes(src_xyz.float(), corr.float(), conf, prior=self.log_prior.exp())
         q = matrix_to_quat(R)
         out = (q, t)
         if return_logits:

@@ -36,11 +36,13 @@ from .checks import check_distance, check_positive_int, check_tensor, check_widt
 from .cost_volume import AttentiveCostVolume
 from .helpers import ValidRows, flatten_pixels, make_mlp, pixel_grid, thin_linear, zero_invalid
 from .pose import PoseHead
-from .procrustes import ProcrustesPoseHead
+from .procrustes import SOLVERS, ProcrustesPoseHead
 from .projection import reproject
 from .pyramid import PyramidLevel
+from .surfels import block_planes
 
 __all__ = [
+    "PLANES",
     "RESIDUALS",
     "PWCPoseRefiner",
     "RefinerOutput",
@@ -72,6 +74,9 @@ def estimate_row_elevation(xyz: Tensor, mask: Tensor) -> Tensor:
 
 #: the ways a refinement level reads its residual pose (``PWCPoseRefiner(residual=...)``)
 RESIDUALS = ("regression", "procrustes")
+
+#: where the planes of the Procrustes residual's matches come from (``PWCPoseRefiner(planes=...)``)
+PLANES = ("neighbours", "input")
 
 
 # ---------------------------------------------------------------------------- containers
@@ -313,6 +318,17 @@ class PWCPoseRefiner(nn.Module):
             (metres) from a warped point take no part in its match (None: no bound).
         match_tangent: with ``residual="procrustes"``, the initial in-plane gain of the matches
             (1: point-to-point, near 0: point-to-plane; ``AttentiveCostVolume``).
+        solver: with ``residual="procrustes"``, how the heads solve for the residual
+            (:data:`lidarreg.layers.procrustes.SOLVERS`: ``"kabsch"`` or ``"point_to_plane"``).
+        robust_scale: with ``residual="procrustes"``, the initial scale (metres, per level) of
+            the heads' robust weights on the matches' distances to their planes, or None.
+        planes: with ``residual="procrustes"``, where the matches' planes come from
+            (:data:`PLANES`): ``"neighbours"``, the covariance of each match's target
+            neighbours at the level; ``"input"``, each target level point's plane fitted to the
+            dense target image it was sampled from (:func:`lidarreg.layers.surfels.block_planes`;
+            ``forward`` then needs ``target_image``).
+        plane_radius: with ``planes="input"``, the radius (metres, per level) of the image
+            points that fit a level point's plane.
         wrap: wrap windows around the azimuth seam.
         backend: backend of :func:`lidarreg_ops.window_select_k`.
 
@@ -358,13 +374,30 @@ class PWCPoseRefiner(nn.Module):
         residual: str = "regression",
         match_radius=None,
         match_tangent=1.0,
+        solver: str = "kabsch",
+        robust_scale=None,
+        planes: str = "neighbours",
+        plane_radius=(0.5, 1.0, 2.0),
         wrap: bool = True,
         backend: str | None = None,
     ) -> None:
         super().__init__()
         if residual not in RESIDUALS:
             raise ValueError(f"residual must be one of {', '.join(map(repr, RESIDUALS))}, got {residual!r}")
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {', '.join(map(repr, SOLVERS))}, got {solver!r}")
+        if planes not in PLANES:
+            raise ValueError(f"planes must be one of {', '.join(map(repr, PLANES))}, got {planes!r}")
+        procrustes_only = dict(solver=solver != "kabsch", robust_scale=robust_scale is not None,
+                               planes=planes != "neighbours")
+        for name, changed in procrustes_only.items():
+            if changed and residual != "procrustes":
+                raise ValueError(f"{name} applies to residual='procrustes' only (got residual={residual!r})")
         self.residual = residual
+        self.solver, self.planes = solver, planes
+        self.robust_scale = _per_level(robust_scale, "robust_scale", check_distance)
+        self.plane_radius = _per_level(plane_radius, "plane_radius", check_distance)
+        self.wrap = bool(wrap)
         self.match_radius = _per_level(match_radius, "match_radius", check_distance)
         self.match_tangent = _per_level(match_tangent, "match_tangent", lambda v, n: float(v))
         try:
@@ -408,6 +441,7 @@ class PWCPoseRefiner(nn.Module):
                                      self.k_source[lv], self.max_dist_source[lv], cost_mlp1, cost_mlp2,
                                      matches=residual == "procrustes", match_radius=self.match_radius[lv],
                                      match_tangent=self.match_tangent[lv],
+                                     match_normals=solver != "kabsch" or self.robust_scale[lv] is not None,
                                      wrap=wrap, backend=backend)
             up_args = dict(kernel=self.upconv_window[lv], k=self.upconv_k[lv], max_dist=self.upconv_max_dist[lv],
                            mlp=upconv_mlp, mlp2=upconv_mlp2, stride=self.strides[lv], wrap=wrap, backend=backend)
@@ -421,7 +455,8 @@ class PWCPoseRefiner(nn.Module):
                 self.mask_upconv.append(mup)
                 head_feat += mup.out_channels
             if residual == "procrustes":
-                self.head.append(ProcrustesPoseHead(E, head_feat, head_mlp))
+                self.head.append(ProcrustesPoseHead(E, head_feat, head_mlp, solver=solver,
+                                                    robust_scale=self.robust_scale[lv]))
             else:
                 self.head.append(PoseHead(E, head_feat, head_mlp, fc_hidden=head_fc_hidden, dropout=head_dropout))
 
@@ -478,6 +513,7 @@ class PWCPoseRefiner(nn.Module):
         *,
         coarse_logits: Tensor | None = None,
         stop_level: int = 0,
+        target_image: tuple[Tensor, Tensor] | None = None,
     ) -> RefinerOutput:
         """Refine the initial pose level by level, from level 2 to ``stop_level`` (Eq. 16-17).
 
@@ -491,12 +527,19 @@ class PWCPoseRefiner(nn.Module):
             coarse_logits: ``(B, h3, w3, C3)`` attention logits of the initial pose head, or
                 None (zero logits).
             stop_level: the finest level computed (0: all).
+            target_image: ``(xyz (B, H, W, 3), mask (B, H, W))``, the dense target image the
+                target levels were sampled from (needed with ``planes="input"``).
 
         Returns:
             :class:`RefinerOutput`: ``poses`` ``[(q_l, t_l)]`` and ``embeddings`` ``[ME_l]``,
             finest first.
         """
         self._check_inputs(source, target, coarse, q3, t3, coarse_logits)
+        if self.planes == "input":
+            if target_image is None:
+                raise ValueError("planes='input' needs target_image=(xyz (B, H, W, 3), mask (B, H, W))")
+            if not (isinstance(target_image, (tuple, list)) and len(target_image) == 2):
+                raise TypeError(f"target_image must be a pair (xyz, mask), got {type(target_image).__name__}")
         if stop_level not in (0, 1, 2, 3):
             raise ValueError(f"stop_level must be 0, 1, 2 or 3, got {stop_level!r}")
         poses: list = [None, None, None, (q3, t3)]
@@ -520,9 +563,12 @@ class PWCPoseRefiner(nn.Module):
             B, h, w, _ = warped.shape
             pixels = reproject(flatten_pixels(warped), row_elev, tgt.shape[1]).reshape(B, h, w, 2)
             # 3. attentive cost volume
-            cv = self.cost[lv](src, tgt, warped, pixels)
+            planes = None
+            if self.planes == "input":
+                planes = block_planes(*target_image, tgt.xyz, tgt.mask, radius=self.plane_radius[lv], wrap=self.wrap)
+            cv = self.cost[lv](src, tgt, warped, pixels, target_planes=planes)
             if self.residual == "procrustes":
-                cv, corr, _, mass = cv  # mass: 0 where a point has no match
+                cv, corr, mass, normal = cv.cost, cv.corr, cv.mass, cv.normal  # mass: 0 where no match
             # 4. set upconv of the coarser embedding (source frame); the mask upconv searches
             # the same neighbourhoods
             nbrs = self.upconv[lv].neighbours(prev.xyz, prev.mask, src.xyz, src.mask)
@@ -538,8 +584,9 @@ class PWCPoseRefiner(nn.Module):
                 head_feat = torch.cat([fs, mup], -1)
             if self.residual == "procrustes":  # Δ maps the warped points onto their matches
                 dq, dt, logits = self.head[lv](flatten_pixels(me), flatten_pixels(head_feat), src.mask.flatten(1),
-                                               flatten_pixels(warped), flatten_pixels(corr),
-                                               mass.flatten(1), return_logits=True)
+                                               flatten_pixels(warped), flatten_pixels(corr), mass.flatten(1),
+                                               normal=None if normal is None else flatten_pixels(normal),
+                                               return_logits=True)
                 logits = logits.reshape(me.shape)
             else:
                 dq, dt, logits = self.head[lv](me, head_feat, src.mask, return_logits=True)

@@ -1,0 +1,98 @@
+"""Surface planes of a level image, fitted to the dense image it was sampled from.
+
+A pyramid level keeps one point per block of its input image (16 x 224 pixels of a
+64 x 1792 scan: one point per 4 x 8 block). The plane of a level point's neighbourhood,
+fitted to the level's own points, is poor where the level is sparse: on the ground a block's
+neighbours at the same level often lie on one ring, and the smallest eigenvector of a line
+is any direction across it. :func:`block_planes` fits each level point's plane to the
+points of the *input* image around its block instead (the block, grown by ``grow`` on each
+axis, within ``radius`` of the level point): a few hundred points over several rings.
+
+The refiner's correspondences project onto these planes
+(``PWCPoseRefiner(planes="input")``, ``docs/refinement.md``). Parameter-free and without
+gradient.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .checks import check_tensor
+
+__all__ = ["block_planes"]
+
+
+def block_planes(image_xyz: Tensor, image_mask: Tensor, level_xyz: Tensor, level_mask: Tensor, *,
+                 radius: float, grow: int = 2, min_points: int = 5,
+                 wrap: bool = True) -> tuple[Tensor, Tensor]:
+    """The plane of every level point, fitted to the input-image points of its block.
+
+    The level is a sampling of the image by blocks of ``(sh, sw) = (ceil(H / h), ceil(W /
+    w))`` pixels. For level pixel ``(r, c)`` the points of the image window of ``(grow * sh,
+    grow * sw)`` pixels centred on its block that are valid and within ``radius`` of the
+    level point give the covariance whose smallest eigenvector is the normal.
+
+    Args:
+        image_xyz: (B, H, W, 3) the dense image; ignored where ``image_mask`` is False.
+        image_mask: (B, H, W) bool.
+        level_xyz: (B, h, w, 3) the level points (in the image's frame).
+        level_mask: (B, h, w) bool.
+        radius: metres; farther image points take no part in a point's plane.
+        grow: window size in blocks (1: the block alone; 2: half a block on each side).
+        min_points: fewer valid points in the window give no plane.
+        wrap: the azimuth wraps around (360-degree scans).
+
+    Returns:
+        normal (B, h, w, 3) unit normals (sign arbitrary; 0 where there is no plane) and
+        planarity (B, h, w) ``1 - l1 / l2`` of the covariance's ascending eigenvalues, in
+        [0, 1]: 1 where the normal is well defined (a plane, however elongated: a strip of
+        ground along a ring), 0 for a line or a blob (and where there is no plane or the
+        level pixel is invalid).
+    """
+    check_tensor(image_xyz, "image_xyz", "(B, H, W, 3)", ndim=4, last=3)
+    check_tensor(level_xyz, "level_xyz", "(B, h, w, 3)", ndim=4, last=3)
+    B, H, W, _ = image_xyz.shape
+    _, h, w, _ = level_xyz.shape
+    if image_mask.shape != (B, H, W) or image_mask.dtype != torch.bool:
+        raise ValueError(f"image_mask must be bool of shape ({B}, {H}, {W}), got {image_mask.dtype} "
+                         f"{tuple(image_mask.shape)}")
+    if level_mask.shape != (level_xyz.shape[0], h, w) or level_mask.dtype != torch.bool:
+        raise ValueError(f"level_mask must be bool of shape {tuple(level_xyz.shape[:3])}, got {level_mask.dtype} "
+                         f"{tuple(level_mask.shape)}")
+    if level_xyz.shape[0] != B:
+        raise ValueError(f"batch size mismatch: image has B={B}, level has B={level_xyz.shape[0]}")
+    if h > H or w > W:
+        raise ValueError(f"the level ({h} x {w}) must not be larger than the image ({H} x {W})")
+    if not (isinstance(radius, (int, float)) and radius > 0):
+        raise ValueError(f"radius must be a positive number (metres), got {radius!r}")
+    if not (isinstance(grow, int) and grow >= 1):
+        raise ValueError(f"grow must be an int >= 1, got {grow!r}")
+    sh, sw = -(-H // h), -(-W // w)
+    kh, kw = sh * grow, sw * grow
+    ph, pw = (kh - sh) // 2, (kw - sw) // 2
+    with torch.no_grad():
+        x = torch.where(image_mask[..., None], image_xyz, torch.zeros((), dtype=image_xyz.dtype,
+                                                                      device=image_xyz.device))
+        x = torch.cat([x.permute(0, 3, 1, 2).double(), image_mask[:, None].double()], 1)  # (B, 4, H, W)
+        x = F.pad(x, (0, w * sw - W, 0, h * sh - H))  # whole blocks
+        if pw:
+            x = torch.cat([x[..., -pw:], x, x[..., :pw]], -1) if wrap else F.pad(x, (pw, pw))
+        x = F.pad(x, (0, 0, ph, ph))
+        cols = F.unfold(x, (kh, kw), stride=(sh, sw))  # (B, 4 * kh * kw, h * w)
+        cols = cols.reshape(B, 4, kh * kw, h * w).permute(0, 3, 2, 1)  # (B, L, K, 4)
+        pts, valid = cols[..., :3], cols[..., 3] > 0.5
+        centre = level_xyz.detach().double().reshape(B, h * w, 1, 3)
+        wgt = (valid & (((pts - centre) ** 2).sum(-1) <= float(radius) ** 2)).double()
+        cnt = wgt.sum(-1, keepdim=True)
+        mean = (wgt.unsqueeze(-1) * pts).sum(-2) / cnt.clamp_min(1)
+        d = (pts - mean.unsqueeze(-2)) * wgt.unsqueeze(-1)
+        cov = d.transpose(-1, -2) @ d / cnt.clamp_min(1).unsqueeze(-1)
+        evals, evecs = torch.linalg.eigh(cov)
+        ok = (cnt.squeeze(-1) >= min_points) & level_mask.reshape(B, h * w) & (evals[..., 2] > 0)
+        normal = torch.where(ok.unsqueeze(-1), evecs[..., 0], torch.zeros_like(evecs[..., 0]))
+        planarity = (1 - evals[..., 0] / evals[..., 1].clamp_min(1e-12)).clamp(0, 1)
+        planarity = torch.where(ok, planarity, torch.zeros_like(planarity))
+    dtype = level_xyz.dtype
+    return normal.to(dtype).reshape(B, h, w, 3), planarity.to(dtype).reshape(B, h, w)
