@@ -16,6 +16,14 @@ from lidarreg.layers.confidence import DEFAULT_THRESHOLD, PoseConfidence
 from tests.test_bev_search import _pair, _rz
 
 
+def _bundled_identity() -> tuple[str, str, int]:
+    """(recipe, sensor, output level) of the bundled network, as `register --json` reports them."""
+    import recipes
+
+    model = recipes.load_pretrained()
+    return model.checkpoint_spec().name, model.config.sensor, model.config.output_level
+
+
 def _conf(pc, src, tgt, T):
     ones = lambda x: torch.ones(x.shape[:2], dtype=torch.bool)  # noqa: E731
     s, t = src[None], tgt[None]
@@ -163,7 +171,7 @@ def test_register_json_says_what_it_did_and_warns_when_not_accepted(tmp_path, hd
     assert res.exit_code == 0, res.output
     data = json.loads(res.stdout[res.stdout.index("{"):])
     assert data["accepted"] is True and DEFAULT_THRESHOLD + 0.1 < data["confidence"] <= 1.0
-    assert data["model"] == "regformer_pp_kitti_bev" and data["sensor"] == "hdl64" and data["output_level"] == 3
+    assert (data["model"], data["sensor"], data["output_level"]) == _bundled_identity()
     assert data["warnings"] == []
     res = runner.invoke(app, ["register", str(a), str(c)])
     assert res.exit_code == 0
@@ -238,7 +246,7 @@ def test_register_names_a_sensor_mismatch_with_the_retained_fraction():
     res = CliRunner().invoke(app, ["register", str(a), str(b), "--json"])
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout[res.stdout.index("{"):])
-    assert (out["model"], out["sensor"], out["output_level"]) == ("regformer_pp_kitti_bev", "hdl64", 3)
+    assert (out["model"], out["sensor"], out["output_level"]) == _bundled_identity()
     mismatch = [w for w in out["warnings"] if "does not fit the hdl64 sensor" in w]
     assert len(mismatch) == 2 and all("--sensor" in w and "hdl32" in w and "% of its points" in w for w in mismatch)
     assert "ring index" not in res.stderr  # the raw torch warning is not printed besides

@@ -23,6 +23,43 @@ from .checks import check_tensor
 
 __all__ = ["block_planes"]
 
+#: a window's pixels are strided down to at most this many rows and columns
+_WINDOW_ROWS, _WINDOW_COLS = 16, 32
+
+
+def _smallest_eigenvector(cov: Tensor) -> tuple[Tensor, Tensor]:
+    """Eigenvalues (ascending) and the unit eigenvector of the smallest one of symmetric 3 x 3
+    matrices given by their upper triangles ``(..., 6)`` = (xx, xy, xz, yy, yz, zz), in closed
+    form (the trigonometric solution; the eigenvector as the largest cross product of two rows
+    of ``A - l1 I``). Where the smallest eigenvalue is repeated (a line or a blob) the vector
+    is some unit vector of its eigenspace."""
+    a, b, c, d, e, f = cov.unbind(-1)
+    q = (a + d + f) / 3
+    p1 = b * b + c * c + e * e
+    p2 = (a - q) ** 2 + (d - q) ** 2 + (f - q) ** 2 + 2 * p1
+    p = torch.sqrt(p2 / 6).clamp_min(1e-30)
+    # B = (A - q I) / p; r = det(B) / 2
+    ba, bd, bf, bb, bc, be = (a - q) / p, (d - q) / p, (f - q) / p, b / p, c / p, e / p
+    r = (ba * (bd * bf - be * be) - bb * (bb * bf - be * bc) + bc * (bb * be - bd * bc)) / 2
+    phi = torch.acos(r.clamp(-1, 1)) / 3
+    l3 = q + 2 * p * torch.cos(phi)
+    l1 = q + 2 * p * torch.cos(phi + 2 * torch.pi / 3)
+    l2 = 3 * q - l1 - l3
+    flat = p2 <= 1e-30 * (q * q).clamp_min(1e-300)  # a multiple of I
+    l1, l2, l3 = (torch.where(flat, q, v) for v in (l1, l2, l3))
+    r0 = torch.stack([a - l1, b, c], -1)
+    r1 = torch.stack([b, d - l1, e], -1)
+    r2 = torch.stack([c, e, f - l1], -1)
+    cands = torch.stack([torch.cross(r0, r1, dim=-1), torch.cross(r0, r2, dim=-1), torch.cross(r1, r2, dim=-1)], -2)
+    norms = cands.norm(dim=-1)
+    best = norms.argmax(-1, keepdim=True)
+    v = torch.gather(cands, -2, best.unsqueeze(-1).expand(*best.shape, 3)).squeeze(-2)
+    n = torch.gather(norms, -1, best)
+    fallback = torch.zeros_like(v)
+    fallback[..., 2] = 1.0
+    v = torch.where(n > 0, v / n.clamp_min(1e-300), fallback)
+    return torch.stack([l1, l2, l3], -1).clamp_min(0), v.float()
+
 
 def block_planes(image_xyz: Tensor, image_mask: Tensor, level_xyz: Tensor, level_mask: Tensor, *,
                  radius: float, grow: int = 2, min_points: int = 5,
@@ -72,26 +109,31 @@ def block_planes(image_xyz: Tensor, image_mask: Tensor, level_xyz: Tensor, level
     sh, sw = -(-H // h), -(-W // w)
     kh, kw = sh * grow, sw * grow
     ph, pw = (kh - sh) // 2, (kw - sw) // 2
+    # at most _WINDOW_ROWS x _WINDOW_COLS pixels of a window take part (every dh-th row, dw-th column)
+    dh = max(1, kh // _WINDOW_ROWS)
+    dw = max(1, kw // _WINDOW_COLS)
     with torch.no_grad():
-        x = torch.where(image_mask[..., None], image_xyz, torch.zeros((), dtype=image_xyz.dtype,
-                                                                      device=image_xyz.device))
-        x = torch.cat([x.permute(0, 3, 1, 2).double(), image_mask[:, None].double()], 1)  # (B, 4, H, W)
+        zero = torch.zeros((), dtype=image_xyz.dtype, device=image_xyz.device)
+        x = torch.where(image_mask[..., None], image_xyz, zero).float()
+        x = torch.cat([x.permute(0, 3, 1, 2), image_mask[:, None].float()], 1)  # (B, 4, H, W)
         x = F.pad(x, (0, w * sw - W, 0, h * sh - H))  # whole blocks
         if pw:
             x = torch.cat([x[..., -pw:], x, x[..., :pw]], -1) if wrap else F.pad(x, (pw, pw))
         x = F.pad(x, (0, 0, ph, ph))
-        cols = F.unfold(x, (kh, kw), stride=(sh, sw))  # (B, 4 * kh * kw, h * w)
-        cols = cols.reshape(B, 4, kh * kw, h * w).permute(0, 3, 2, 1)  # (B, L, K, 4)
-        pts, valid = cols[..., :3], cols[..., 3] > 0.5
-        centre = level_xyz.detach().double().reshape(B, h * w, 1, 3)
-        wgt = (valid & (((pts - centre) ** 2).sum(-1) <= float(radius) ** 2)).double()
-        cnt = wgt.sum(-1, keepdim=True)
-        mean = (wgt.unsqueeze(-1) * pts).sum(-2) / cnt.clamp_min(1)
-        d = (pts - mean.unsqueeze(-2)) * wgt.unsqueeze(-1)
-        cov = d.transpose(-1, -2) @ d / cnt.clamp_min(1).unsqueeze(-1)
-        evals, evecs = torch.linalg.eigh(cov)
-        ok = (cnt.squeeze(-1) >= min_points) & level_mask.reshape(B, h * w) & (evals[..., 2] > 0)
-        normal = torch.where(ok.unsqueeze(-1), evecs[..., 0], torch.zeros_like(evecs[..., 0]))
+        cols = F.unfold(x, (-(-kh // dh), -(-kw // dw)), dilation=(dh, dw), stride=(sh, sw))
+        cols = cols.reshape(B, 4, -1, h * w)  # (B, 4, K, L): every dh-th row, dw-th column of a window
+        centre = level_xyz.detach().float().reshape(B, h * w, 3).transpose(1, 2).unsqueeze(2)  # (B, 3, 1, L)
+        d = cols[:, :3] - centre  # (B, 3, K, L): offsets from the level point
+        wgt = ((cols[:, 3] > 0.5) & ((d * d).sum(1) <= float(radius) ** 2)).float()  # (B, K, L)
+        cnt = wgt.sum(1)  # (B, L)
+        inv = 1.0 / cnt.clamp_min(1)
+        m1 = (d * wgt.unsqueeze(1)).sum(2) * inv.unsqueeze(1)  # (B, 3, L) mean offset
+        wd = d * wgt.unsqueeze(1)
+        cov = torch.stack([(wd[:, i] * d[:, j]).sum(1) * inv - m1[:, i] * m1[:, j]
+                           for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))], -1)  # (B, L, 6)
+        evals, normal = _smallest_eigenvector(cov.double())
+        ok = (cnt >= min_points) & level_mask.reshape(B, h * w) & (evals[..., 2] > 0)
+        normal = torch.where(ok.unsqueeze(-1), normal, torch.zeros_like(normal))
         planarity = (1 - evals[..., 0] / evals[..., 1].clamp_min(1e-12)).clamp(0, 1)
         planarity = torch.where(ok, planarity, torch.zeros_like(planarity))
     dtype = level_xyz.dtype
