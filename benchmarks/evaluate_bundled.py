@@ -10,6 +10,7 @@ Usage::
     python benchmarks/evaluate_bundled.py CHECKPOINT [--seeds 1000 1001 1002 1003 1004]
         [--frames 60] [--bundle | --out-dir DIR] [--steps N] [--hours H] [--machine "..."]
         [--command "..."] [--budget "..."] [--run RUN_DIR] [--output-level N] [--update-card]
+        [--compare LABEL=CHECKPOINT ...]
 
 ``--bundle`` copies the checkpoint to recipes/weights/regformer_pp_kitti_sim.safetensors and
 writes the card next to it (config, training command, steps, hours, machine, commit, results,
@@ -18,6 +19,9 @@ the validation learning curve of ``--run``); ``--out-dir`` writes both to anothe
 (the training record stays). Every table has the network's own BEV search alone beside it, on
 the same pairs (``bev_search_alone``, ``network_over_search``). ``--output-level N`` bundles the weights with the network's ``output_level`` set to N, ``auto``
 to the level the validation picks for the run's best checkpoint (``best.json`` of ``--run``).
+``--compare LABEL=CHECKPOINT`` scores another model on the same pairs, recorded under LABEL
+beside the network (e.g. ``untrained_refiner=...``: the same network before its refiner was
+trained, to say what the training added).
 """
 
 from __future__ import annotations
@@ -128,8 +132,8 @@ def kitti_pairs():
 
 
 def attribution(ours: dict, search: dict) -> dict:
-    """The network's mean errors over all pairs as a fraction of the search's alone (< 1: the learned
-    layers improve on the search)."""
+    """The network's mean errors over all pairs as a fraction of another method's on the same pairs
+    (the search alone: < 1 where the learned layers improve on the search)."""
     out = {}
     for k in ("rte_mean_all", "rre_mean_all"):
         a, b = ours.get(k), search.get(k)
@@ -166,10 +170,18 @@ def main() -> int:
     ap.add_argument("--update-card", action="store_true",
                     help="score the bundled weights and rewrite only the evaluation of their card (the training "
                          "record stays)")
+    ap.add_argument("--compare", action="append", default=[], metavar="LABEL=CHECKPOINT",
+                    help="also score this model on the same pairs, recorded under LABEL (repeatable)")
     ap.add_argument("--output-level", default=None, choices=["0", "1", "2", "3", "auto"],
                     help="bundle with this output level; auto: the level the validation of --run picks for its "
                          "best checkpoint (lowest rte_l / 2 m + rre_l / 5 deg in best.json)")
     args = ap.parse_args()
+    compare = {}
+    for item in args.compare:
+        label, sep, path = item.partition("=")
+        if not sep or not label or not Path(path).exists():
+            ap.error(f"--compare expects LABEL=CHECKPOINT with an existing file, got {item!r}")
+        compare[label] = recipes.load_model(path).eval()
     torch.set_num_threads(2)
     ckpt = args.checkpoint
     if ckpt.suffix == ".pt":  # a training checkpoint: export its model first
@@ -202,11 +214,14 @@ def main() -> int:
     results["kitti_real_1_to_5_frames"] = {"pairs": len(real), "orders": "both",
                                            "reference": "converged GICP (chained init)",
                                            "regformer_pp": score(net, real)[0]}
-    if search is not None:
-        for key, pairs in (("simulator", sim), ("kitti_real_1_to_5_frames", real)):
+    for key, pairs in (("simulator", sim), ("kitti_real_1_to_5_frames", real)):
+        if search is not None:
             results[key]["bev_search_alone"] = score(search, pairs)[0]
             results[key]["network_over_search"] = attribution(results[key]["regformer_pp"],
                                                               results[key]["bev_search_alone"])
+        for label, other in compare.items():
+            results[key][label] = score(lambda s, t, m=other: m.register(s, t), pairs)[0]
+            results[key][f"network_over_{label}"] = attribution(results[key]["regformer_pp"], results[key][label])
     r, g = results["simulator"]["regformer_pp"], results["simulator"]["gicp_identity"]
     bars = {
         "rr>=0.95": r["rr"] >= 0.95,

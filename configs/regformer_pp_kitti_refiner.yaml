@@ -11,7 +11,7 @@
 #   lidarreg train configs/regformer_pp_kitti_refiner.yaml --max-minutes 60            # first chunk
 #   lidarreg train configs/regformer_pp_kitti_refiner.yaml --resume --max-minutes 60   # every next one
 #
-# Validation on ten held-out drives (seeds 2000-2009, 80 pairs) every 50 steps keeps the best
+# Validation on ten held-out drives (seeds 2000-2009, 80 pairs) every 100 steps keeps the best
 # model in <dir>/best.safetensors; its levels' errors choose the output level.
 model:
   name: regformer_pp_kitti_bev_planes
@@ -76,7 +76,7 @@ checkpoint:
   keep: 2
   export: regformer_pp_kitti_refiner.safetensors
 validation:
-  every: 50
+  every: 100
   seeds: [2000, 2001, 2002, 2003, 2004, 2005, 2006, 2007, 2008, 2009]
   gap: 10
   pairs_per_seed: 4
