@@ -3,8 +3,8 @@
 # volumes' learned correspondences, with the planes fitted to the dense target image and robust
 # weights (recipe regformer_pp_kitti_bev_planes, docs/refinement.md).
 #
-# Starts from the committed weights (backbone, association, OT, pose head and the refiner's cost
-# volumes and upconvs; the correspondence layers start afresh) and trains the refiner only
+# Starts from the committed weights (backbone, association, OT, pose head and the refiner; layers
+# the weights do not have start afresh) and trains the refiner only
 # (optim.train_only), from the coarse pose moved by up to 1 m and 2 degrees every step
 # (refine_start_noise). Sized for two CPU cores and trained in chunks (docs/training.md):
 #

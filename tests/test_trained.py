@@ -1,4 +1,5 @@
-"""Properties of the bundled (trained) network on the real KITTI scans of ../shared/data.
+"""Properties of the bundled (trained) network: on the real KITTI scans of ../shared/data, and
+what its refiner makes of a start off the true pose on simulated pairs.
 
 They use the bundled weights, so they fail if the weights regress: each property must stay
 within the value the weights' card recorded when they were bundled (plus a small margin for
@@ -18,7 +19,7 @@ from .conftest import kitti_scan
 from .realdata import PROPERTY_PAIRS, trained_properties
 
 #: what a registering network must reach (the card's "properties_bars")
-BARS = {"inverse_rte": 0.3, "inverse_rre": 0.5}
+BARS = {"inverse_rte": 0.1, "inverse_rre": 0.2}
 
 
 @pytest.fixture(scope="module")
@@ -58,3 +59,38 @@ def test_inverse_consistency_and_yaw_equivariance(bundled, scans):
     if card.get("evaluation", {}).get("bars", {}) and all(card["evaluation"]["bars"].values()):
         for key, bar in BARS.items():
             assert got[key] <= bar, (key, got[key], bar)
+
+
+def test_the_refiner_corrects_a_start_off_the_true_pose(bundled):
+    """Started 0.5 m and 1 deg off the true pose (the validation's ``inject_offset``), the bundled
+    network's output level ends within 0.1 m / 0.25 deg of it on average over simulated pairs ten
+    frames apart, in both orders (a drive of the card's seeds, not of the training or the
+    validation)."""
+    from lidarreg.geometry import se3_from_qt, se3_to_qt
+    from lidarreg.metrics import registration_errors
+    from lidarreg.sim import Simulator
+    from lidarreg.train.validation import INJECT_OFFSET
+
+    if bundled.config.output_level == 3:
+        pytest.skip("the bundled network outputs its coarse pose: no refiner level runs")
+    sim = Simulator(bundled.config.sensor, seed=1000)
+    traj = sim.trajectory(26)
+    scans = {f: sim.scan(f, traj) for f in (0, 10, 15, 25)}
+    src, tgt, T = [], [], []
+    for a, b in ((0, 10), (10, 0), (15, 25), (25, 15)):
+        src.append(torch.from_numpy(np.ascontiguousarray(scans[a].points[:, :3])))
+        tgt.append(torch.from_numpy(np.ascontiguousarray(scans[b].points[:, :3])))
+        T.append(np.linalg.inv(scans[b].pose) @ scans[a].pose)
+    T = np.stack(T)
+    dx, dy, yaw = INJECT_OFFSET  # 0.5 m and 1 deg, the sign alternating
+    starts = T.copy()
+    for i, sign in enumerate((1.0, -1.0) * 2):
+        c, s = np.cos(np.radians(sign * yaw)), np.sin(np.radians(sign * yaw))
+        starts[i, :3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ T[i, :3, :3]
+        starts[i, :2, 3] += sign * np.array([dx, dy])
+    with torch.no_grad():
+        out = bundled(src, tgt, init_pose=se3_to_qt(torch.from_numpy(starts).float()))
+    start_rte, start_rre = registration_errors(se3_from_qt(*out.poses[3]).double().numpy(), T)
+    assert np.allclose(start_rte, 0.5, atol=1e-3) and np.allclose(start_rre, 1.0, atol=1e-3)
+    rte, rre = registration_errors(out.transform.double().numpy(), T)
+    assert rte.mean() <= 0.1 and rre.mean() <= 0.25, (rte, rre)
