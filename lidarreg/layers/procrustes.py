@@ -74,6 +74,17 @@ class _StableSVD(torch.autograd.Function):
         return U @ inner @ Vt
 
 
+
+def _point_weights(weight: Tensor | None, src: Tensor) -> Tensor:
+    """The (B, N) weights of a solve on ``src`` (B, N, 3): ones where None, else checked."""
+    B, N, _ = src.shape
+    if weight is None:
+        return torch.ones(B, N, dtype=src.dtype, device=src.device)
+    if not isinstance(weight, Tensor) or weight.shape != (B, N):
+        raise ValueError(f"weight must be a tensor of shape (B, N) = ({B}, {N}), got "
+                         f"{tuple(getattr(weight, 'shape', ())) or type(weight).__name__}")
+    return weight
+
 def weighted_procrustes(src: Tensor, tgt: Tensor, weight: Tensor | None = None, *,
                         prior: float | Tensor = 0.0, eps: float = 1e-9) -> tuple[Tensor, Tensor]:
     """The rigid motion ``(R, t)`` minimising ``sum_i w_i |R src_i + t - tgt_i|^2 + prior |R - I|^2 / 2``.
@@ -107,12 +118,7 @@ def weighted_procrustes(src: Tensor, tgt: Tensor, weight: Tensor | None = None, 
     if src.shape != tgt.shape:
         raise ValueError(f"src and tgt must have the same shape (B, N, 3), got {tuple(src.shape)} and "
                          f"{tuple(tgt.shape)}")
-    B, N, _ = src.shape
-    if weight is None:
-        weight = torch.ones(B, N, dtype=src.dtype, device=src.device)
-    if not isinstance(weight, Tensor) or weight.shape != (B, N):
-        raise ValueError(f"weight must be a tensor of shape (B, N) = ({B}, {N}), got "
-                         f"{tuple(getattr(weight, 'shape', ())) or type(weight).__name__}")
+    weight = _point_weights(weight, src)
     out_dtype = src.dtype
     x, y, w = src.double(), tgt.double(), weight.double()
     if not torch.compiler.is_compiling() and bool((w < 0).any()):
@@ -126,7 +132,7 @@ def weighted_procrustes(src: Tensor, tgt: Tensor, weight: Tensor | None = None, 
     H = (w[..., None] * xc).transpose(1, 2) @ yc  # (B, 3, 3)
     # a tiny isotropic term keeps the SVD well defined for H = 0 (it picks R = I there)
     scale = H.detach().abs().amax(dim=(1, 2), keepdim=True).clamp_min(1.0)
-    eye = torch.eye(3, dtype=H.dtype, device=H.device).expand(B, 3, 3)
+    eye = torch.eye(3, dtype=H.dtype, device=H.device).expand(H.shape[0], 3, 3)
     prior = torch.as_tensor(prior, dtype=H.dtype, device=H.device).reshape(())
     H = H + (1e-12 * scale + prior) * eye
     U, _, Vh = _StableSVD.apply(H)
@@ -173,12 +179,7 @@ def point_to_plane_step(src: Tensor, tgt: Tensor, normal: Tensor, weight: Tensor
     if not (src.shape == tgt.shape == normal.shape):
         raise ValueError(f"src, tgt and normal must have the same shape (B, N, 3), got {tuple(src.shape)}, "
                          f"{tuple(tgt.shape)} and {tuple(normal.shape)}")
-    B, N, _ = src.shape
-    if weight is None:
-        weight = torch.ones(B, N, dtype=src.dtype, device=src.device)
-    if not isinstance(weight, Tensor) or weight.shape != (B, N):
-        raise ValueError(f"weight must be a tensor of shape ({B}, {N}), got "
-                         f"{tuple(getattr(weight, 'shape', ())) or type(weight).__name__}")
+    weight = _point_weights(weight, src)
     if not damping >= 0:
         raise ValueError(f"damping must be >= 0, got {damping!r}")
     out_dtype = src.dtype
@@ -249,7 +250,7 @@ class ProcrustesPoseHead(nn.Module):
     * ``R, t = weighted_procrustes(x, y, c, prior=exp(log_prior))``, ``q = quat(R)``: a learned
       pull towards the identity rotation (initially 1 m^2) keeps the pose of uninformative
       correspondences (an untrained network's nearly uniform plan) near the identity.
-      With ``solver="point_to_plane"`` (matches that lie on planes with known normals, as the
+      With ``solver="point_to_plane"`` (no ``log_prior``) (matches that lie on planes with known normals, as the
       refiner's): one damped Gauss-Newton step of point-to-plane alignment instead
       (:func:`point_to_plane_step`), which moves along every constrained direction at once.
     * with ``robust_scale`` (metres): each confidence is multiplied by the Geman-McClure weight
@@ -298,7 +299,8 @@ class ProcrustesPoseHead(nn.Module):
         self.logit_mlp = make_mlp(me_channels + feat_channels, widths, last_activation=False,
                                   negative_slope=negative_slope)
         self.confidence = nn.Linear(me_channels, 1)
-        self.log_prior = nn.Parameter(torch.zeros(()))
+        if solver == "kabsch":  # the point-to-plane step has its own damping instead
+            self.log_prior = nn.Parameter(torch.zeros(()))
         with torch.no_grad():  # start from uniform confidences
             self.confidence.weight.zero_()
             self.confidence.bias.zero_()
