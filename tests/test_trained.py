@@ -69,7 +69,7 @@ def test_the_refiner_corrects_a_start_off_the_true_pose(bundled):
     from lidarreg.geometry import se3_from_qt, se3_to_qt
     from lidarreg.metrics import registration_errors
     from lidarreg.sim import Simulator
-    from lidarreg.train.validation import INJECT_OFFSET
+    from lidarreg.train.validation import offset_poses
 
     if bundled.config.output_level == 3:
         pytest.skip("the bundled network outputs its coarse pose: no refiner level runs")
@@ -82,12 +82,7 @@ def test_the_refiner_corrects_a_start_off_the_true_pose(bundled):
         tgt.append(torch.from_numpy(np.ascontiguousarray(scans[b].points[:, :3])))
         T.append(np.linalg.inv(scans[b].pose) @ scans[a].pose)
     T = np.stack(T)
-    dx, dy, yaw = INJECT_OFFSET  # 0.5 m and 1 deg, the sign alternating
-    starts = T.copy()
-    for i, sign in enumerate((1.0, -1.0) * 2):
-        c, s = np.cos(np.radians(sign * yaw)), np.sin(np.radians(sign * yaw))
-        starts[i, :3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ T[i, :3, :3]
-        starts[i, :2, 3] += sign * np.array([dx, dy])
+    starts = offset_poses(T)  # 0.5 m and 1 deg off, the sign alternating
     with torch.no_grad():
         out = bundled(src, tgt, init_pose=se3_to_qt(torch.from_numpy(starts).float()))
     start_rte, start_rre = registration_errors(se3_from_qt(*out.poses[3]).double().numpy(), T)

@@ -36,8 +36,8 @@ from lidarreg.evaluation.metrics import registration_errors
 
 from .config import ValidationConfig
 
-__all__ = ["INJECT_OFFSET", "RR_MAX_RRE_DEG", "RR_MAX_RTE_M", "Validator", "as_scalars", "best_key", "is_better", "read_validation",
-           "score_estimates", "threshold_error"]
+__all__ = ["INJECT_OFFSET", "RR_MAX_RRE_DEG", "RR_MAX_RTE_M", "Validator", "as_scalars", "best_key", "is_better",
+           "offset_poses", "read_validation", "score_estimates", "threshold_error"]
 
 #: the registration-recall thresholds of the simulator benchmarks (KITTI, 10 frames)
 RR_MAX_RTE_M, RR_MAX_RRE_DEG = 2.0, 5.0
@@ -46,8 +46,9 @@ RR_MAX_RTE_M, RR_MAX_RRE_DEG = 2.0, 5.0
 INJECT_OFFSET = (0.4, 0.3, 1.0)
 
 
-def _offset_poses(T: np.ndarray) -> np.ndarray:
-    """(P, 4, 4) true poses off by exactly +-INJECT_OFFSET (RTE 0.5 m, RRE 1 deg; sign alternating)."""
+def offset_poses(T: np.ndarray) -> np.ndarray:
+    """The (P, 4, 4) poses ``T`` moved off by exactly +-INJECT_OFFSET (RTE 0.5 m, RRE 1 deg; the sign
+    alternates over the poses): the starts of the ``inject_offset_*`` test."""
     from lidarreg.data.augment import euler_zyx_to_matrix
 
     out = np.array(T, dtype=np.float64, copy=True)
@@ -140,7 +141,7 @@ class Validator:
         from the true pose, ``offset``: moved by :data:`INJECT_OFFSET`)."""
         starts = np.stack([p[2] for p in pairs])
         if offset:
-            starts = _offset_poses(starts)
+            starts = offset_poses(starts)
         from lidarreg.geometry import se3_to_qt
         from lidarreg.models.protocol import model_device
 
