@@ -127,6 +127,9 @@ class RegFormerConfig:
     refine_robust_scale: Optional[tuple[float, float, float]] = None
     """Procrustes residual: initial scale (metres, levels 0, 1, 2) of the robust weights on the
     matches' distances to their planes (None: none)."""
+    refine_area_range: Optional[tuple[float, float, float]] = None
+    """Procrustes residual: weigh each match by the surface its pixel covers, ``min(r,
+    area_range)^2`` of its range ``r`` (metres, levels 0, 1, 2; None: pixels count alike)."""
     refine_planes: str = "neighbours"
     """Procrustes residual: the matches' planes from the target ``neighbours`` at each level, or
     fitted to the dense ``input`` image the target level was sampled from."""

@@ -79,7 +79,8 @@ class RegFormer(RegistrationModel, nn.Module):
             (ch[0], ch[1], ch[2], me_channels), windows_target=c.refine_windows, k_target=c.refine_k_target,
             head_mlp=c.head_mlp, detach_pose=c.refine_detach_pose, residual=c.refine_residual,
             match_radius=c.refine_match_radius, match_tangent=c.refine_match_tangent, solver=c.refine_solver,
-            robust_scale=c.refine_robust_scale, planes=c.refine_planes, backend=c.ops_backend,
+            robust_scale=c.refine_robust_scale, area_range=c.refine_area_range, planes=c.refine_planes,
+            backend=c.ops_backend,
         )
         self.confidence = PoseConfidence(cell=c.bev_cell, extent=c.bev_extent, min_height=c.bev_min_height)
         self.criterion = RegistrationLoss(alpha=c.loss_alpha, k_t_init=c.loss_k_t, k_r_init=c.loss_k_r,

@@ -257,3 +257,27 @@ def test_head_robust_weights_ignore_matches_off_their_planes():
         head(me, None, mask, src, tgt)
     with pytest.raises(ValueError, match="solver"):
         ProcrustesPoseHead(8, 0, (8,), solver="gicp")
+
+
+def test_head_area_weights_keep_a_near_moving_object_out():
+    """Two fifths of the points on an object within 2 m of the sensor that moves 0.15 m on its
+    own (its matches consistent, near their planes, so the robust weights keep them): weighed by
+    the surface their pixels cover (``area_range``), the head lands within 1 cm of the motion;
+    with every pixel alike it is pulled more than 2 cm towards the object."""
+    src, tgt, n, R, t = _planar_matches(B=1, N=500, seed=6)
+    src, tgt = src.clone(), tgt.clone()
+    near = torch.arange(500) < 200
+    src[:, near] = src[:, near] / src[:, near].norm(dim=-1, keepdim=True) * 1.5
+    shift = torch.tensor([0.15, 0.0, 0.0], dtype=torch.float64)
+    slide = tgt[:, near] - (src[:, near] @ R.transpose(1, 2) + t[:, None])
+    tgt[:, near] = src[:, near] @ R.transpose(1, 2) + t[:, None] + shift + slide
+    mask = torch.ones(1, 500, dtype=torch.bool)
+    me = torch.zeros(1, 500, 8, dtype=torch.float64)
+    err = {}
+    for area in (None, 10.0):
+        head = ProcrustesPoseHead(8, 0, (8,), solver="point_to_plane", robust_scale=0.3, area_range=area).double()
+        _, t1 = head(me, None, mask, src, tgt, normal=n)
+        err[area] = float((t1.detach() - t).norm())
+    assert err[10.0] < 0.01 and err[None] > 0.02, err
+    with pytest.raises(ValueError, match="area_range"):
+        ProcrustesPoseHead(8, 0, (8,), solver="point_to_plane", area_range=0.0)

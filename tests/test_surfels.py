@@ -58,10 +58,13 @@ def test_block_planes_of_a_box_are_its_faces():
     xwall = ((p[:, 0].abs() - 14).abs() < 1e-3) & ~floor
     ywall = ((p[:, 1].abs() - 9).abs() < 1e-3) & ~floor & ~xwall
     assert int(floor.sum()) > 50 and int(xwall.sum()) > 20 and int(ywall.sum()) > 20
-    assert float(n[floor & (p[:, 0].abs() < 12.5) & (p[:, 1].abs() < 7.5)][:, 2].min()) > 0.999
-    assert float(n[xwall & (p[:, 1].abs() < 7.5) & (p[:, 2] > -0.6)][:, 0].min()) > 0.999
-    assert float(n[ywall & (p[:, 0].abs() < 12.5) & (p[:, 2] > -0.6)][:, 1].min()) > 0.999
-    assert float(planarity[lv.mask][floor & (p[:, 0].abs() < 12.5) & (p[:, 1].abs() < 7.5)].min()) > 0.9
+    has = planarity[lv.mask] > 0  # a window on one ring has no plane (min_rows)
+    inner = floor & (p[:, 0].abs() < 12.5) & (p[:, 1].abs() < 7.5)
+    assert float(has[inner].double().mean()) > 0.9
+    assert float(n[inner & has][:, 2].min()) > 0.999
+    assert float(n[xwall & has & (p[:, 1].abs() < 7.5) & (p[:, 2] > -0.6)][:, 0].min()) > 0.999
+    assert float(n[ywall & has & (p[:, 0].abs() < 12.5) & (p[:, 2] > -0.6)][:, 1].min()) > 0.999
+    assert float(planarity[lv.mask][inner & has].min()) > 0.9
     assert float(normal[~lv.mask].abs().max()) == 0.0 and float(planarity[~lv.mask].abs().max()) == 0.0
 
 
@@ -155,3 +158,33 @@ def test_refiner_planes_need_the_target_image_and_a_procrustes_residual():
         coarse = PyramidLevel(xyz[:, ::8, ::16], torch.zeros(1, 4, 16, 12, dtype=torch.float64), mask[:, ::8, ::16])
         ref = PWCPoseRefiner((6, 8, 10, 12), residual="procrustes", planes="input").double()
         ref(lv, lv, coarse, torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64), torch.zeros(1, 3, dtype=torch.float64))
+
+
+def _rings_on_a_floor(noise: float):
+    """(1, 8, 512, 3) image of rings on the floor z = -1.7, 8, 10, ... 22 m out, the points moved
+    along their rays by Gaussian range noise of ``noise`` metres; its (4, 8) level."""
+    g = torch.Generator().manual_seed(5)
+    az = torch.arange(512, dtype=torch.float64) * (2 * math.pi / 512)
+    rng = 8.0 + 2.0 * torch.arange(8, dtype=torch.float64)
+    xyz = torch.stack([rng[:, None] * az.cos(), rng[:, None] * az.sin(), torch.full((8, 512), -1.7, dtype=torch.float64)], -1)
+    ray = xyz / xyz.norm(dim=-1, keepdim=True)
+    xyz = (xyz + ray * noise * torch.randn(8, 512, 1, generator=g, dtype=torch.float64))[None]
+    mask = torch.ones(1, 8, 512, dtype=torch.bool)
+    return xyz, mask, xyz[:, ::4, ::8].contiguous(), mask[:, ::4, ::8].contiguous()
+
+
+def test_block_planes_of_one_ring_are_no_planes():
+    """A window whose points lie on one ring gives no plane: the range noise spreads the ring
+    along the laser's rays, and the 'plane' of the ring and its rays is tilted by the rays'
+    depression angle (12 degrees at 8 m). Over two rings the floor's normal comes out."""
+    xyz, mask, lxyz, lmask = _rings_on_a_floor(0.03)
+    n1, p1 = block_planes(xyz, mask, lxyz, lmask, radius=0.5, min_rows=1)
+    tilt = torch.rad2deg(torch.acos(n1[..., 2].abs().clamp(max=1)))
+    assert float(p1.min()) > 0.5 and float(tilt[0, 0].median()) > 8.0
+    n2, p2 = block_planes(xyz, mask, lxyz, lmask, radius=0.5)  # default min_rows=2
+    assert float(p2.abs().max()) == 0.0 and float(n2.abs().max()) == 0.0
+    n3, p3 = block_planes(xyz, mask, lxyz, lmask, radius=3.0)
+    tilt3 = torch.rad2deg(torch.acos(n3[..., 2].abs().clamp(max=1)))
+    assert float(p3.min()) > 0.9 and float(tilt3.max()) < 1.5
+    with pytest.raises(ValueError, match="min_rows"):
+        block_planes(xyz, mask, lxyz, lmask, radius=0.5, min_rows=0)

@@ -280,14 +280,18 @@ class ProcrustesPoseHead(nn.Module):
     """
 
     def __init__(self, me_channels: int, feat_channels: int, mlp: Sequence[int] = (128, 64), *,
-                 negative_slope: float = 0.1, solver: str = "kabsch", robust_scale: float | None = None) -> None:
+                 negative_slope: float = 0.1, solver: str = "kabsch", robust_scale: float | None = None,
+                 area_range: float | None = None) -> None:
         super().__init__()
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(map(repr, SOLVERS))}, got {solver!r}")
         if robust_scale is not None and not (isinstance(robust_scale, (int, float)) and robust_scale > 0):
             raise ValueError(f"robust_scale must be a positive number (metres) or None, got {robust_scale!r}")
+        if area_range is not None and not (isinstance(area_range, (int, float)) and area_range > 0):
+            raise ValueError(f"area_range must be a positive number (metres) or None, got {area_range!r}")
         self.solver = solver
         self.robust = robust_scale is not None
+        self.area_range = None if area_range is None else float(area_range)
         if self.robust:
             self.log_sigma = nn.Parameter(torch.tensor(math.log(float(robust_scale))))
         widths = tuple(int(v) for v in mlp)
@@ -307,7 +311,7 @@ class ProcrustesPoseHead(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"me_channels={self.me_channels}, feat_channels={self.feat_channels}, solver={self.solver!r}, "
-                f"robust={self.robust}")
+                f"robust={self.robust}, area_range={self.area_range}")
 
     def forward(self, me: Tensor, feat: Tensor | None, mask: Tensor, src_xyz: Tensor, corr: Tensor,
                 mass: Tensor | None = None, *, normal: Tensor | None = None, return_logits: bool = False,
@@ -341,6 +345,9 @@ class ProcrustesPoseHead(nn.Module):
         if self.robust:
             r = ((corr - src_xyz) * normal).sum(-1).detach().float() / self.log_sigma.exp()
             conf = conf / (1 + r * r) ** 2
+        if self.area_range is not None:
+            rng = src_xyz.detach().float().norm(dim=-1).clamp(max=self.area_range) / self.area_range
+            conf = conf * rng * rng
         conf = torch.where(mask, conf, 0.0)
         if self.solver == "point_to_plane":
             R, t = point_to_plane_step(src_xyz.float(), corr.float(), normal.float(), conf)

@@ -322,6 +322,11 @@ class PWCPoseRefiner(nn.Module):
             (:data:`lidarreg.layers.procrustes.SOLVERS`: ``"kabsch"`` or ``"point_to_plane"``).
         robust_scale: with ``residual="procrustes"``, the initial scale (metres, per level) of
             the heads' robust weights on the matches' distances to their planes, or None.
+        area_range: with ``residual="procrustes"``, weigh each match by the surface its pixel
+            covers: the heads' confidences times ``min(|p|, area_range)^2 / area_range^2``
+            of the warped point's range (metres, per level), or None (pixels count alike; a
+            moving object next to the sensor then fills a large part of the image and of the
+            solve).
         planes: with ``residual="procrustes"``, where the matches' planes come from
             (:data:`PLANES`): ``"neighbours"``, the covariance of each match's target
             neighbours at the level; ``"input"``, each target level point's plane fitted to the
@@ -329,6 +334,8 @@ class PWCPoseRefiner(nn.Module):
             ``forward`` then needs ``target_image``).
         plane_radius: with ``planes="input"``, the radius (metres, per level) of the image
             points that fit a level point's plane.
+        plane_min_rows: with ``planes="input"``, the image rows (rings) those points must span
+            for a plane (per level; ``block_planes(min_rows=...)``).
         wrap: wrap windows around the azimuth seam.
         backend: backend of :func:`lidarreg_ops.window_select_k`.
 
@@ -376,8 +383,10 @@ class PWCPoseRefiner(nn.Module):
         match_tangent=1.0,
         solver: str = "kabsch",
         robust_scale=None,
+        area_range=None,
         planes: str = "neighbours",
         plane_radius=(0.5, 1.0, 2.0),
+        plane_min_rows=2,
         wrap: bool = True,
         backend: str | None = None,
     ) -> None:
@@ -389,14 +398,16 @@ class PWCPoseRefiner(nn.Module):
         if planes not in PLANES:
             raise ValueError(f"planes must be one of {', '.join(map(repr, PLANES))}, got {planes!r}")
         procrustes_only = dict(solver=solver != "kabsch", robust_scale=robust_scale is not None,
-                               planes=planes != "neighbours")
+                               area_range=area_range is not None, planes=planes != "neighbours")
         for name, changed in procrustes_only.items():
             if changed and residual != "procrustes":
                 raise ValueError(f"{name} applies to residual='procrustes' only (got residual={residual!r})")
         self.residual = residual
         self.solver, self.planes = solver, planes
         self.robust_scale = _per_level(robust_scale, "robust_scale", check_distance)
+        self.area_range = _per_level(area_range, "area_range", check_distance)
         self.plane_radius = _per_level(plane_radius, "plane_radius", check_distance)
+        self.plane_min_rows = _per_level(plane_min_rows, "plane_min_rows", check_positive_int)
         self.wrap = bool(wrap)
         self.match_radius = _per_level(match_radius, "match_radius", check_distance)
         self.match_tangent = _per_level(match_tangent, "match_tangent", lambda v, n: float(v))
@@ -456,7 +467,8 @@ class PWCPoseRefiner(nn.Module):
                 head_feat += mup.out_channels
             if residual == "procrustes":
                 self.head.append(ProcrustesPoseHead(E, head_feat, head_mlp, solver=solver,
-                                                    robust_scale=self.robust_scale[lv]))
+                                                    robust_scale=self.robust_scale[lv],
+                                                    area_range=self.area_range[lv]))
             else:
                 self.head.append(PoseHead(E, head_feat, head_mlp, fc_hidden=head_fc_hidden, dropout=head_dropout))
 
@@ -565,7 +577,8 @@ class PWCPoseRefiner(nn.Module):
             # 3. attentive cost volume
             planes = None
             if self.planes == "input":
-                planes = block_planes(*target_image, tgt.xyz, tgt.mask, radius=self.plane_radius[lv], wrap=self.wrap)
+                planes = block_planes(*target_image, tgt.xyz, tgt.mask, radius=self.plane_radius[lv],
+                                      min_rows=self.plane_min_rows[lv], wrap=self.wrap)
             cv = self.cost[lv](src, tgt, warped, pixels, target_planes=planes)
             if self.residual == "procrustes":
                 cv, corr, mass, normal = cv.cost, cv.corr, cv.mass, cv.normal  # mass: 0 where no match

@@ -6,7 +6,8 @@ fitted to the level's own points, is poor where the level is sparse: on the grou
 neighbours at the same level often lie on one ring, and the smallest eigenvector of a line
 is any direction across it. :func:`block_planes` fits each level point's plane to the
 points of the *input* image around its block instead (the block, grown by ``grow`` on each
-axis, within ``radius`` of the level point): a few hundred points over several rings.
+axis, within ``radius`` of the level point): a few hundred points over several rings. A
+window whose points within the radius lie on one ring gives no plane (``min_rows``).
 
 The refiner's correspondences project onto these planes
 (``PWCPoseRefiner(planes="input")``, ``docs/refinement.md``). Parameter-free and without
@@ -63,7 +64,7 @@ def _smallest_eigenvector(cov: Tensor) -> tuple[Tensor, Tensor]:
 
 def block_planes(image_xyz: Tensor, image_mask: Tensor, level_xyz: Tensor, level_mask: Tensor, *,
                  radius: float, grow: int = 2, min_points: int = 5,
-                 wrap: bool = True) -> tuple[Tensor, Tensor]:
+                 wrap: bool = True, min_rows: int = 2) -> tuple[Tensor, Tensor]:
     """The plane of every level point, fitted to the input-image points of its block.
 
     The level is a sampling of the image by blocks of ``(sh, sw) = (ceil(H / h), ceil(W /
@@ -79,6 +80,11 @@ def block_planes(image_xyz: Tensor, image_mask: Tensor, level_xyz: Tensor, level
         radius: metres; farther image points take no part in a point's plane.
         grow: window size in blocks (1: the block alone; 2: half a block on each side).
         min_points: fewer valid points in the window give no plane.
+        min_rows: the points must lie on at least this many image rows (rings), or there is
+            no plane. One ring's points are a line along the ring that the range noise spreads
+            along the laser's rays; its smallest eigenvector is then tilted to contain the rays
+            (on the ground: by the rays' depression angle), which biases every match that lands
+            a little nearer or farther than the level point.
         wrap: the azimuth wraps around (360-degree scans).
 
     Returns:
@@ -106,6 +112,8 @@ def block_planes(image_xyz: Tensor, image_mask: Tensor, level_xyz: Tensor, level
         raise ValueError(f"radius must be a positive number (metres), got {radius!r}")
     if not (isinstance(grow, int) and grow >= 1):
         raise ValueError(f"grow must be an int >= 1, got {grow!r}")
+    if not (isinstance(min_rows, int) and min_rows >= 1):
+        raise ValueError(f"min_rows must be an int >= 1, got {min_rows!r}")
     sh, sw = -(-H // h), -(-W // w)
     kh, kw = sh * grow, sw * grow
     ph, pw = (kh - sh) // 2, (kw - sw) // 2
@@ -133,6 +141,10 @@ def block_planes(image_xyz: Tensor, image_mask: Tensor, level_xyz: Tensor, level
                            for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))], -1)  # (B, L, 6)
         evals, normal = _smallest_eigenvector(cov.double())
         ok = (cnt >= min_points) & level_mask.reshape(B, h * w) & (evals[..., 2] > 0)
+        if min_rows > 1:
+            kr = -(-kh // dh)
+            rows = (wgt.reshape(B, kr, -1, h * w).sum(2) > 0).sum(1)
+            ok = ok & (rows >= min_rows)
         normal = torch.where(ok.unsqueeze(-1), normal, torch.zeros_like(normal))
         planarity = (1 - evals[..., 0] / evals[..., 1].clamp_min(1e-12)).clamp(0, 1)
         planarity = torch.where(ok, planarity, torch.zeros_like(planarity))
