@@ -335,7 +335,10 @@ class PWCPoseRefiner(nn.Module):
         plane_radius: with ``planes="input"``, the radius (metres, per level) of the image
             points that fit a level point's plane.
         plane_min_rows: with ``planes="input"``, the image rows (rings) those points must span
-            for a plane (per level; ``block_planes(min_rows=...)``).
+            for a plane (per level; ``block_planes(min_rows=...)``): two at level 0, where a
+            one-ring plane tilts the consecutive-scan poses; one at levels 1 and 2, whose wider
+            radius spans several rings anyway and whose one-ring planes keep a narrow scan's
+            steps constrained (docs/refinement.md).
         wrap: wrap windows around the azimuth seam.
         backend: backend of :func:`lidarreg_ops.window_select_k`.
 
@@ -386,7 +389,7 @@ class PWCPoseRefiner(nn.Module):
         area_range=None,
         planes: str = "neighbours",
         plane_radius=(0.5, 1.0, 2.0),
-        plane_min_rows=2,
+        plane_min_rows=(2, 1, 1),
         wrap: bool = True,
         backend: str | None = None,
     ) -> None:
