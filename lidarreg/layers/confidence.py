@@ -33,7 +33,7 @@ __all__ = ["DEFAULT_PRIOR", "DEFAULT_THRESHOLD", "PoseConfidence"]
 #: cells of structure added to the normaliser (a map of few cells cannot score high)
 DEFAULT_PRIOR = 40.0
 #: ``confidence >= DEFAULT_THRESHOLD``: the pose is accepted (docs/evaluation.md)
-DEFAULT_THRESHOLD = 0.43
+DEFAULT_THRESHOLD = 0.44
 
 
 class PoseConfidence(nn.Module):
