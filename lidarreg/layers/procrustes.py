@@ -30,6 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from ..geometry import matrix_to_quat
+from .checks import check_distance
 from .helpers import make_mlp, masked_softmax
 
 __all__ = ["SOLVERS", "ProcrustesPoseHead", "point_to_plane_step", "soft_correspondences", "weighted_procrustes"]
@@ -74,7 +75,6 @@ class _StableSVD(torch.autograd.Function):
         return U @ inner @ Vt
 
 
-
 def _point_weights(weight: Tensor | None, src: Tensor) -> Tensor:
     """The (B, N) weights of a solve on ``src`` (B, N, 3): ones where None, else checked."""
     B, N, _ = src.shape
@@ -84,6 +84,7 @@ def _point_weights(weight: Tensor | None, src: Tensor) -> Tensor:
         raise ValueError(f"weight must be a tensor of shape (B, N) = ({B}, {N}), got "
                          f"{tuple(getattr(weight, 'shape', ())) or type(weight).__name__}")
     return weight
+
 
 def weighted_procrustes(src: Tensor, tgt: Tensor, weight: Tensor | None = None, *,
                         prior: float | Tensor = 0.0, eps: float = 1e-9) -> tuple[Tensor, Tensor]:
@@ -250,9 +251,14 @@ class ProcrustesPoseHead(nn.Module):
     * ``R, t = weighted_procrustes(x, y, c, prior=exp(log_prior))``, ``q = quat(R)``: a learned
       pull towards the identity rotation (initially 1 m^2) keeps the pose of uninformative
       correspondences (an untrained network's nearly uniform plan) near the identity.
-      With ``solver="point_to_plane"`` (no ``log_prior``) (matches that lie on planes with known normals, as the
+      With ``solver="point_to_plane"`` (matches that lie on planes with known normals, as the
       refiner's): one damped Gauss-Newton step of point-to-plane alignment instead
-      (:func:`point_to_plane_step`), which moves along every constrained direction at once.
+      (:func:`point_to_plane_step`), which moves along every constrained direction at once;
+      its damping replaces ``log_prior``, which this solver does not have.
+    * with ``area_range`` (metres): each confidence is also multiplied by ``min(|x_i|,
+      area_range)^2 / area_range^2``, the surface the point's pixel covers (a pixel of a
+      spinning scanner grows with the square of the range): an object next to the sensor
+      fills many pixels but little of the scene.
     * with ``robust_scale`` (metres): each confidence is multiplied by the Geman-McClure weight
       ``(1 + (r_i / sigma)^2)^-2`` of its residual along the normal ``r_i = n_i . (y_i -
       x_i)`` (no gradient through ``r_i``), with a learned ``sigma = exp(log_sigma)``: matches
@@ -267,6 +273,8 @@ class ProcrustesPoseHead(nn.Module):
             ``normal`` in ``forward``).
         robust_scale: initial ``sigma`` of the robust weights (metres; needs ``normal``), or
             None for none.
+        area_range: range (metres) from which on a pixel's surface counts fully, or None
+            (every point alike).
 
     Shapes (``forward``):
         me (B, N, C_me); feat (B, N, C_f) or None; mask (B, N) bool;
@@ -287,11 +295,9 @@ class ProcrustesPoseHead(nn.Module):
             raise ValueError(f"solver must be one of {', '.join(map(repr, SOLVERS))}, got {solver!r}")
         if robust_scale is not None and not (isinstance(robust_scale, (int, float)) and robust_scale > 0):
             raise ValueError(f"robust_scale must be a positive number (metres) or None, got {robust_scale!r}")
-        if area_range is not None and not (isinstance(area_range, (int, float)) and area_range > 0):
-            raise ValueError(f"area_range must be a positive number (metres) or None, got {area_range!r}")
         self.solver = solver
         self.robust = robust_scale is not None
-        self.area_range = None if area_range is None else float(area_range)
+        self.area_range = check_distance(area_range, "area_range")
         if self.robust:
             self.log_sigma = nn.Parameter(torch.tensor(math.log(float(robust_scale))))
         widths = tuple(int(v) for v in mlp)

@@ -128,7 +128,8 @@ def block_planes(image_xyz: Tensor, image_mask: Tensor, level_xyz: Tensor, level
         if pw:
             x = torch.cat([x[..., -pw:], x, x[..., :pw]], -1) if wrap else F.pad(x, (pw, pw))
         x = F.pad(x, (0, 0, ph, ph))
-        cols = F.unfold(x, (-(-kh // dh), -(-kw // dw)), dilation=(dh, dw), stride=(sh, sw))
+        kr, kc = -(-kh // dh), -(-kw // dw)  # rows and columns of a window that take part
+        cols = F.unfold(x, (kr, kc), dilation=(dh, dw), stride=(sh, sw))
         cols = cols.reshape(B, 4, -1, h * w)  # (B, 4, K, L): every dh-th row, dw-th column of a window
         centre = level_xyz.detach().float().reshape(B, h * w, 3).transpose(1, 2).unsqueeze(2)  # (B, 3, 1, L)
         d = cols[:, :3] - centre  # (B, 3, K, L): offsets from the level point
@@ -142,8 +143,7 @@ def block_planes(image_xyz: Tensor, image_mask: Tensor, level_xyz: Tensor, level
         evals, normal = _smallest_eigenvector(cov.double())
         ok = (cnt >= min_points) & level_mask.reshape(B, h * w) & (evals[..., 2] > 0)
         if min_rows > 1:
-            kr = -(-kh // dh)
-            rows = (wgt.reshape(B, kr, -1, h * w).sum(2) > 0).sum(1)
+            rows = (wgt.reshape(B, kr, kc, h * w).sum(2) > 0).sum(1)  # (B, L) rows holding a point
             ok = ok & (rows >= min_rows)
         normal = torch.where(ok.unsqueeze(-1), normal, torch.zeros_like(normal))
         planarity = (1 - evals[..., 0] / evals[..., 1].clamp_min(1e-12)).clamp(0, 1)
