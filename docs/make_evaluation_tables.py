@@ -10,13 +10,17 @@ learned weight) on the same pairs:
 * ``far``: a held-out drive (seed 6200, 200 frames), pairs 20-40 m apart in both orders
   (every 7th frame with the frames 20-40 m from it, 15 of them spread over the distances),
   and ``lidarreg eval --protocol min-distance:10`` / ``min-distance:20`` on the same drive;
+* ``real``: the confidence on the real scans of ``../shared/data`` (test data, only checked):
+  the 30 ordered pairs of the six KITTI scans, pairs of scans that do not overlap (KITTI,
+  nuScenes, Argoverse 1 and 2, fast_gicp against each other, both orders), and the KITTI pair
+  000005 -> 000000 with the source moved 30-80 m away and turned by 0 or 90 degrees;
 * ``example``: ``lidarreg eval --protocol frame-gap:10`` on a 60-frame drive (seed 0).
 
 Scans are simulated once into ``--cache`` (default ``.cache``, git-ignored).
 
 Usage::
 
-    python docs/make_evaluation_tables.py [hard] [far] [example] [--cache .cache]
+    python docs/make_evaluation_tables.py [hard] [far] [real] [example] [--cache .cache]
 """
 
 from __future__ import annotations
@@ -124,6 +128,57 @@ def far(cache: Path) -> None:
                   f"{(c.accepted_failures if c.failures else 0) * c.failures:.0f}/{c.failures} |")
 
 
+def real(cache: Path) -> None:
+    """The confidence on the real scans of ../shared/data (test data: checked, never used to choose)."""
+    from lidarreg.evaluation.baselines import make_baseline
+    from lidarreg.evaluation.ground_truth import refine_ground_truth
+    from lidarreg.io import read_points
+
+    data = ROOT.parent / "shared" / "data"
+    if not data.is_dir():
+        print(f"the real scans are not there ({data})")
+        return
+    kitti = [read_points(data / "kitti_hdl64_6frames" / f"{i:06d}.bin") for i in range(6)]
+    others = {"nuScenes": read_points(next((data / "nuscenes_sweep").iterdir())),
+              "Argoverse 1": read_points(next((data / "argoverse1_sweep").glob("*.ply"))),
+              "Argoverse 2": read_points(sorted((data / "av2_pair" / "sensors" / "lidar").glob("*.feather"))[0]),
+              "fast_gicp": read_points(sorted((data / "fastgicp_pcd").glob("*.pcd"))[0])}
+    apart = [("KITTI", n) for n in others] + [("Argoverse 2", "fast_gicp"), ("nuScenes", "Argoverse 2"),
+                                              ("Argoverse 1", "fast_gicp")]
+    scans = {"KITTI": kitti[0], **others}
+    gicp = make_baseline("gicp")
+    init = np.eye(4)
+    for k in range(5):  # consecutive frames: GICP converges
+        init = gicp(kitti[k], kitti[k + 1]) @ init
+    ref = np.linalg.inv(refine_ground_truth(kitti[0], kitti[5], init, method="gicp").T)  # 000005 -> 000000
+    print("| check | method | result |")
+    print("|---|---|---|")
+    for label, spec in METHODS:
+        method = get_method(spec)
+        est = [estimate(method, kitti[i], kitti[j]) for i in range(6) for j in range(6) if i != j]
+        print(f"| the 30 ordered KITTI pairs | {label} | {sum(bool(e.accepted) for e in est)}/30 accepted, "
+              f"lowest {min(e.confidence for e in est):.2f} |")
+        worst = []
+        for a, b in apart:
+            for s_, t_ in ((a, b), (b, a)):
+                e = estimate(method, scans[s_], scans[t_])
+                worst.append((e.confidence, e.accepted, f"{s_} -> {t_}"))
+        print(f"| {len(worst)} pairs that do not overlap | {label} | {sum(not w[1] for w in worst)}/{len(worst)} rejected, "
+              f"highest {max(w[0] for w in worst):.2f} ({max(worst)[2]}) |")
+        for dist in (30.0, 40.0, 60.0, 80.0):
+            for yaw in (0.0, 90.0):
+                c, s_ = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+                M = np.array([[c, -s_, 0, dist], [s_, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+                moved = kitti[5].copy()
+                moved[:, :3] = kitti[5][:, :3] @ M[:3, :3].T + M[:3, 3]
+                e = estimate(method, moved, kitti[0])
+                rte, rre = registration_errors(e.transform, ref @ np.linalg.inv(M))
+                right = bool(rte[0] < 2.0 and rre[0] < 5.0)
+                print(f"| KITTI 000005 -> 000000, source moved {dist:.0f} m, turned {yaw:.0f} deg | {label} | "
+                      f"pose {'right' if right else 'wrong'} ({rte[0]:.2f} m), confidence {e.confidence:.2f}, "
+                      f"{'accepted' if e.accepted else 'rejected'} |")
+
+
 def example(cache: Path) -> None:
     path = _drive(cache, 0, 60)
     data = open_kitti(path)
@@ -134,17 +189,17 @@ def example(cache: Path) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("tables", nargs="*", help="hard, far and / or example (default: all three)")
+    ap.add_argument("tables", nargs="*", help="hard, far, real and / or example (default: all four)")
     ap.add_argument("--cache", type=Path, default=ROOT / ".cache")
     args = ap.parse_args()
     warnings.filterwarnings("ignore", message=".*ring index.*")
-    tables = args.tables or ["hard", "far", "example"]
-    unknown = sorted(set(tables) - {"hard", "far", "example"})
+    tables = args.tables or ["hard", "far", "real", "example"]
+    unknown = sorted(set(tables) - {"hard", "far", "real", "example"})
     if unknown:
-        ap.error(f"unknown table(s) {', '.join(unknown)}: expected hard, far or example")
+        ap.error(f"unknown table(s) {', '.join(unknown)}: expected hard, far, real or example")
     for name in tables:
         print(f"## {name}\n")
-        {"hard": hard, "far": far, "example": example}[name](args.cache)
+        {"hard": hard, "far": far, "real": real, "example": example}[name](args.cache)
         print()
     return 0
 

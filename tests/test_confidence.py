@@ -68,7 +68,74 @@ def test_few_cells_cannot_score_high_by_chance():
     pole = torch.tensor([[3.2, -4.6, z] for z in np.linspace(-1.7, 2.0, 20)] +
                         [[-6.5, 2.5, z] for z in np.linspace(-1.7, 2.0, 20)], dtype=torch.float32)
     assert _conf(PoseConfidence(), pole, pole, torch.eye(4)) < DEFAULT_THRESHOLD
-    assert _conf(PoseConfidence(prior=0.0), pole, pole, torch.eye(4)) == 1.0
+    assert _conf(PoseConfidence(prior=0.0, rival_shift=0.0), pole, pole, torch.eye(4)) == 1.0
+    # and two cells are as well laid onto each other by the turn that swaps them: a rival
+    assert _conf(PoseConfidence(prior=0.0), pole, pole, torch.eye(4)) == 0.5
+
+
+def _facades(starts_left, starts_right, length: float = 3.0, lateral: float = 6.0) -> torch.Tensor:
+    """Houses ``length`` m long along x (starting at the given x, metres) and 2 m deep on both
+    sides of a street."""
+    z = np.linspace(-1.7, 2.0, 8)
+    pts = [[x0 + dx, side * (lateral + dy), h] for side, starts in ((1.0, starts_left), (-1.0, starts_right))
+           for x0 in starts for dx in np.arange(0.25, length, 0.5) for dy in (0.25, 1.25) for h in z]
+    return torch.tensor(pts, dtype=torch.float32)
+
+
+def test_rivals_are_the_best_placements_away_from_the_pose():
+    src, tgt, T = _pair(3, 7.0, (-9.5, 1.2))
+    pc = PoseConfidence()
+    ones = lambda x: torch.ones(x.shape[:2], dtype=torch.bool)  # noqa: E731
+    from lidarreg.layers.bev_search import bev_structure_map
+
+    kw = dict(cell=1.0, extent=40.0, min_height=0.3)
+    moved = src[None] @ T[:3, :3].T + T[:3, 3]
+    smap = bev_structure_map(moved, ones(moved), **kw)[0]
+    tmap = bev_structure_map(tgt[None], ones(tgt[None]), **kw)[0]
+    rival = float(pc.rivals(smap[None], tmap[None])[0])
+    # by hand: the set cells' centres turned about the map's centre (every 3 degrees), moved to
+    # the cell they fall in, and counted on the target's cells for every shift within 16 cells,
+    # the placements within 10 degrees and 3 cells of the pose left out
+    cells = np.argwhere(smap.numpy() > 0) + 0.5 - 40.0
+    target = tmap.numpy() > 0
+    di, dj = (d.ravel() for d in np.meshgrid(np.arange(-16, 17), np.arange(-16, 17), indexing="ij"))
+    best = 0
+    for psi in np.arange(120) * (2 * np.pi / 120) - np.pi:
+        c, s_ = np.cos(np.float32(psi)), np.sin(np.float32(psi))
+        turned = np.floor(np.stack([c * cells[:, 0] - s_ * cells[:, 1], s_ * cells[:, 0] + c * cells[:, 1]], 1) + 40.0)
+        turned = np.unique(turned[((turned >= 0) & (turned < 80)).all(1)].astype(int), axis=0)
+        i, j = turned[:, 0][None] + di[:, None], turned[:, 1][None] + dj[:, None]  # (shifts, cells)
+        inside = (i >= 0) & (i < 80) & (j >= 0) & (j < 80)
+        counts = (target[i.clip(0, 79), j.clip(0, 79)] & inside).sum(1)
+        if abs(np.degrees(psi)) < 10.0:
+            counts[(np.abs(di) <= 3) & (np.abs(dj) <= 3)] = 0
+        best = max(best, int(counts.max()))
+    assert rival == best > 0
+    share = _conf(PoseConfidence(rival_shift=0.0), src, tgt, T)
+    overlap = float((smap * tmap).sum())
+    assert _conf(pc, src, tgt, T) == pytest.approx(share * min(1.0, overlap / (2.0 * rival)), rel=1e-6)
+
+
+def test_a_pose_with_an_equal_rival_loses_half_its_share():
+    # a street of identical facades every 8 m: the pose one house off lays as much structure as the truth
+    regular = np.arange(-36.0, 36.0, 8.0) + 0.3
+    street = _facades(regular, regular)
+    part = street[street[:, 0].abs() < 21.0]  # the source sees the middle houses only
+    T = torch.eye(4)
+    share = _conf(PoseConfidence(rival_shift=0.0), part, street, T)
+    assert share > 0.5
+    assert _conf(PoseConfidence(), part, street, T) == pytest.approx(0.5 * share)
+    assert _conf(PoseConfidence(rival_shift=0.0), part, street, _moved(T, 8.0)) == pytest.approx(share)
+    # a scene of varied structure: the truth has no rival near its overlap, and keeps its share
+    src, tgt, T = _pair(4, -5.0, (6.0, 2.0))
+    share = _conf(PoseConfidence(rival_shift=0.0), src, tgt, T)
+    assert share > 0.8 and _conf(PoseConfidence(), src, tgt, T) == share
+
+
+def test_rival_settings_are_checked():
+    for bad in (dict(rival_shift=-1.0), dict(rival_yaw_step_deg=0.0), dict(margin=0.0), dict(exclude_shift=-1.0)):
+        with pytest.raises(ValueError, match="rival_shift"):
+            PoseConfidence(**bad)
 
 
 def test_bad_input_is_named():

@@ -44,7 +44,7 @@ from ..geometry import matrix_to_quat, quat_mul, quat_to_matrix
 from .checks import check_cloud_pair, check_mask, check_tensor
 from .ground import ground_plane, level_rotation
 
-__all__ = ["BEVPoseSearch", "BEVSearchOutput", "bev_structure_map", "pad_clouds"]
+__all__ = ["BEVPoseSearch", "BEVSearchOutput", "bev_structure_map", "pad_clouds", "rotate_structure_map"]
 
 
 def pad_clouds(clouds, device=None) -> tuple[Tensor, Tensor]:
@@ -111,6 +111,30 @@ def bev_structure_map(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, extent: f
     lo = torch.full((B * G * G,), math.inf, device=p.device).scatter_reduce(0, lin, z, "amin")
     return ((hi - lo) > min_height).float().view(B, G, G)
 
+
+
+def rotate_structure_map(smap: Tensor, psi: Tensor, centre: Tensor | None = None) -> Tensor:
+    """(B, G, G) structure maps turned about their centre by (B, Y) yaws (radians) -> (B, Y, G, G) bool.
+
+    Nearest-cell resampling of the set cells' centres (a cell lands on the cell its rotated
+    centre falls in; what falls outside the map is dropped). ``centre``: optional (B, 2) whole
+    cells added to every rotated cell's (row, column), a shift of the turned map.
+    """
+    B, G = smap.shape[0], smap.shape[-1]
+    Y = psi.shape[1]
+    axis = torch.arange(G, device=smap.device, dtype=torch.float32) + 0.5 - 0.5 * G  # cell centres, in cells
+    b_idx, ii, jj = torch.nonzero(smap > 0, as_tuple=True)
+    x, y = axis[ii], axis[jj]
+    cp, sp = torch.cos(psi[b_idx]), torch.sin(psi[b_idx])  # (P, Y)
+    ri = torch.floor(cp * x[:, None] - sp * y[:, None] + 0.5 * G).long()
+    rj = torch.floor(sp * x[:, None] + cp * y[:, None] + 0.5 * G).long()
+    if centre is not None:
+        ri, rj = ri + centre[b_idx, 0:1], rj + centre[b_idx, 1:2]
+    inside = (ri >= 0) & (ri < G) & (rj >= 0) & (rj < G)
+    k = (b_idx[:, None] * Y + torch.arange(Y, device=smap.device)[None]).expand_as(ri)
+    rotated = torch.zeros(B * Y * G * G + 1, dtype=torch.bool, device=smap.device)  # the last cell takes what falls outside
+    rotated[torch.where(inside, k * G * G + ri * G + rj, B * Y * G * G)] = True
+    return rotated[:-1].view(B, Y, G, G)
 
 class BEVSearchOutput(NamedTuple):
     """``(q, t, score)``: the searched pose and the best score of each pair."""
@@ -216,26 +240,11 @@ class BEVPoseSearch(nn.Module):
         three steps apart), (B, top) fields."""
         B, G = smap.shape[0], smap.shape[-1]
         c, S = cell, shift_cells
-        extent = 0.5 * G * c
-        axis = (torch.arange(G, device=smap.device, dtype=torch.float32) + 0.5) * c - extent
-        # rotate the source maps by every candidate yaw (nearest-cell resampling of the centres)
         psi = yaw[:, None] + offsets[None]  # (B, Y)
         Y = psi.shape[1]
-        b_idx, ii, jj = torch.nonzero(smap > 0, as_tuple=True)
-        x, y = axis[ii], axis[jj]
-        cp, sp = torch.cos(psi[b_idx]), torch.sin(psi[b_idx])  # (P, Y)
-        xr, yr = cp * x[:, None] - sp * y[:, None], sp * x[:, None] + cp * y[:, None]
-        ri = torch.floor((xr + extent) / c).long()
-        rj = torch.floor((yr + extent) / c).long()
-        if centre is not None:
-            ri, rj = ri + centre[b_idx, 0:1], rj + centre[b_idx, 1:2]
-        inside = (ri >= 0) & (ri < G) & (rj >= 0) & (rj < G)
-        k = (b_idx[:, None] * Y + torch.arange(Y, device=smap.device)[None]).expand_as(ri)
-        rotated = torch.zeros(B * Y * G * G + 1, dtype=torch.bool, device=smap.device)  # the last cell takes what falls outside
-        rotated[torch.where(inside, k * G * G + ri * G + rj, B * Y * G * G)] = True
         # count, for every yaw and shift, the rotated source cells that land on target structure
         # (exact integer counts: the sparse kernel visits the ~10 % set cells only)
-        score = shift_overlap(tmap > 0, rotated[:-1].view(B, Y, G, G), S).float()  # (B, Y, 2S+1, 2S+1)
+        score = shift_overlap(tmap > 0, rotate_structure_map(smap, psi, centre), S).float()  # (B, Y, 2S+1, 2S+1)
         per_yaw, arg = score.flatten(2).max(2)  # (B, Y)
         if top == 1:
             best, yi = per_yaw.max(1)

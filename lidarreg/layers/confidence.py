@@ -1,18 +1,36 @@
-"""Confidence of a registration: how much of the upright structure the pose lays onto itself.
+"""Confidence of a registration: how much of the upright structure the pose lays onto itself,
+and how much better it does so than any other placement.
 
 A wrong pose leaves the walls, poles and trunks of the source beside those of the target; a
 right one lays them on top of each other. The confidence of a source -> target pose ``T``
 compares the bird's-eye-view structure maps (:func:`lidarreg.layers.bev_search.bev_structure_map`)
 of the target and of the source moved by ``T``, both in the target frame:
 
-    overlap = sum_cells S_T(u) * D(T)(u),     confidence = overlap / (min(|S_T|, |T|) + prior)
+    overlap = sum_cells S_T(u) * D(T)(u),     share = overlap / (min(|S_T|, |T|) + prior)
 
 where ``S_T`` is the moved source's map, ``D(T)`` the target's map (dilated by ``tolerance``
-cells if asked: a looser pose keeps more of its overlap, but so does a wrong one), ``|.|`` the cells of structure of a map
-and ``prior`` a number of cells that keeps a scan with little structure (an open field, a
-quarter of a scan) from scoring high by chance. It is in [0, 1]: the fraction of the smaller
-map's structure that the pose explains. Normalising by the smaller map makes a cropped scan
-(half or a quarter of its field of view) score as high as a full one.
+cells if asked: a looser pose keeps more of its overlap, but so does a wrong one), ``|.|`` the
+cells of structure of a map and ``prior`` a number of cells that keeps a scan with little
+structure (an open field, a quarter of a scan) from scoring high by chance. The share is in
+[0, 1]: the fraction of the smaller map's structure that the pose explains. Normalising by
+the smaller map makes a cropped scan (half or a quarter of its field of view) score as high
+as a full one.
+
+The share alone cannot tell a right pose of two scans that share little (far apart, or a
+quarter of a scan) from a wrong pose that lays some structure on other structure by chance
+(a street placed one block off, two scans of different places). What tells them apart is
+whether the pose has **rivals**: the right pose lays its structure on the target much better
+than the source turned or shifted anywhere else does, a wrong one has placements elsewhere
+that do about as well. With ``rival`` the largest overlap of the moved source's map turned
+about the target's sensor (every ``rival_yaw_step_deg`` over the circle) and shifted (within
+``rival_shift`` metres, whole cells), among the placements more than ``exclude_yaw_deg`` or
+``exclude_shift`` metres from the pose,
+
+    distinct = min(1, overlap / (margin * max(rival, 1))),    confidence = share * distinct
+
+so a pose keeps its share where it lays at least ``margin`` times the structure of its best
+rival, and loses it in proportion where it does not (``rival_shift=0``: no rival search, the
+share alone).
 
 It uses nothing of the method that gave ``T``: the same confidence scores the learned networks
 and the classical methods (docs/evaluation.md, "Confidence"), and ``confidence >= threshold``
@@ -22,10 +40,14 @@ drives of :mod:`lidarreg.evaluation.hard_set` (simulated, never the real test sc
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor, nn
 
-from .bev_search import bev_structure_map
+from lidarreg_ops import shift_overlap
+
+from .bev_search import bev_structure_map, rotate_structure_map
 from .checks import check_cloud_pair
 
 __all__ = ["DEFAULT_PRIOR", "DEFAULT_THRESHOLD", "PoseConfidence"]
@@ -33,11 +55,12 @@ __all__ = ["DEFAULT_PRIOR", "DEFAULT_THRESHOLD", "PoseConfidence"]
 #: cells of structure added to the normaliser (a map of few cells cannot score high)
 DEFAULT_PRIOR = 40.0
 #: ``confidence >= DEFAULT_THRESHOLD``: the pose is accepted (docs/evaluation.md)
-DEFAULT_THRESHOLD = 0.44
+DEFAULT_THRESHOLD = 0.25
 
 
 class PoseConfidence(nn.Module):
-    """Confidence in [0, 1] of source -> target poses by the structure they lay onto each other.
+    """Confidence in [0, 1] of source -> target poses by the structure they lay onto each other
+    and by their rivals (see the module docstring).
 
     Args:
         cell, extent, min_height: of the structure maps (:func:`bev_structure_map`; the BEV
@@ -46,6 +69,12 @@ class PoseConfidence(nn.Module):
         tolerance: the target's map is dilated by this many cells (0: none, the default; 1: a
             3 x 3 neighbourhood, which lets wrong poses score higher too).
         threshold: ``accept`` is ``confidence >= threshold`` (:data:`DEFAULT_THRESHOLD`).
+        rival_shift: metres the rival placements are shifted within (whole cells); 0: no
+            rival search (the confidence is the share alone).
+        rival_yaw_step_deg: step of the rival placements' yaws over the whole circle.
+        exclude_yaw_deg, exclude_shift: placements within both of the pose (degrees, metres)
+            are the pose itself, not rivals.
+        margin: how many times its best rival's overlap a pose must lay for its full share.
 
     ``forward(src_xyz (B, N, 3), src_mask (B, N), tgt_xyz (B, M, 3), tgt_mask (B, M),
     transform (B, 4, 4))`` returns the (B,) float confidence; no gradient flows (a score of
@@ -53,19 +82,36 @@ class PoseConfidence(nn.Module):
     """
 
     def __init__(self, cell: float = 1.0, extent: float = 40.0, min_height: float = 0.3,
-                 prior: float = DEFAULT_PRIOR, threshold: float = DEFAULT_THRESHOLD, tolerance: int = 0) -> None:
+                 prior: float = DEFAULT_PRIOR, threshold: float = DEFAULT_THRESHOLD, tolerance: int = 0, *,
+                 rival_shift: float = 16.0, rival_yaw_step_deg: float = 3.0, exclude_yaw_deg: float = 10.0,
+                 exclude_shift: float = 3.0, margin: float = 2.0) -> None:
         super().__init__()
         if cell <= 0 or extent <= 0 or prior < 0 or not 0.0 <= threshold <= 1.0 or int(tolerance) < 0:
             raise ValueError(f"PoseConfidence: cell and extent must be positive, prior and tolerance >= 0 and "
                              f"threshold in [0, 1], got cell={cell}, extent={extent}, prior={prior}, "
                              f"tolerance={tolerance}, threshold={threshold}")
+        if rival_shift < 0 or rival_yaw_step_deg <= 0 or exclude_yaw_deg < 0 or exclude_shift < 0 or margin <= 0:
+            raise ValueError(f"PoseConfidence: rival_shift, exclude_yaw_deg and exclude_shift must be >= 0, "
+                             f"rival_yaw_step_deg and margin positive, got rival_shift={rival_shift}, "
+                             f"rival_yaw_step_deg={rival_yaw_step_deg}, exclude_yaw_deg={exclude_yaw_deg}, "
+                             f"exclude_shift={exclude_shift}, margin={margin}")
         self.tolerance = int(tolerance)
         self.cell, self.extent, self.min_height = float(cell), float(extent), float(min_height)
         self.prior, self.threshold = float(prior), float(threshold)
+        self.rival_cells = int(math.ceil(rival_shift / cell - 1e-9))
+        self.exclude_cells = int(math.floor(exclude_shift / cell + 1e-9))
+        self.exclude_yaw = math.radians(exclude_yaw_deg)
+        self.margin = float(margin)
+        n = max(int(round(360.0 / rival_yaw_step_deg)), 1)
+        yaws = torch.arange(n, dtype=torch.float64) * (2 * math.pi / n) - math.pi
+        self.register_buffer("rival_yaws", yaws.float(), persistent=False)
 
     def extra_repr(self) -> str:
+        rivals = (f", rival_shift={self.rival_cells * self.cell}, rival_yaws={self.rival_yaws.numel()}, "
+                  f"exclude=({math.degrees(self.exclude_yaw):g} deg, {self.exclude_cells * self.cell} m), "
+                  f"margin={self.margin}" if self.rival_cells else "")
         return (f"cell={self.cell}, extent={self.extent}, min_height={self.min_height}, prior={self.prior}, "
-                f"tolerance={self.tolerance}, threshold={self.threshold}")
+                f"tolerance={self.tolerance}, threshold={self.threshold}{rivals}")
 
     @torch.no_grad()
     def forward(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
@@ -88,7 +134,23 @@ class PoseConfidence(nn.Module):
         overlap = (smap * near).flatten(1).sum(1)
         smaller = torch.minimum(smap.flatten(1).sum(1), tmap.flatten(1).sum(1))
         conf = (overlap / (smaller + self.prior).clamp_min(1e-6)).clamp(0.0, 1.0)
+        if self.rival_cells:
+            conf = conf * (overlap / (self.margin * self.rivals(smap, near).clamp_min(1.0))).clamp(max=1.0)
         return torch.where(finite, conf, torch.zeros_like(conf))
+
+    def rivals(self, smap: Tensor, tmap: Tensor) -> Tensor:
+        """The largest overlap of the rival placements: (B, G, G) structure maps of the moved
+        source and of the target (the target's frame) -> (B,) cells of structure. The rivals are
+        the moved source's map turned about the map's centre (the target's sensor) by every
+        ``rival_yaws`` and shifted by whole cells within ``rival_shift``, less the placements
+        within ``exclude_yaw_deg`` and ``exclude_shift`` of the pose (the pose itself)."""
+        B = smap.shape[0]
+        rotated = rotate_structure_map(smap, self.rival_yaws.to(smap.device).expand(B, -1))
+        S = self.rival_cells
+        score = shift_overlap(tmap > 0, rotated, S)  # (B, Y, 2S + 1, 2S + 1)
+        d = torch.arange(-S, S + 1, device=smap.device).abs() <= self.exclude_cells
+        same = (self.rival_yaws.to(smap.device).abs() < self.exclude_yaw)[:, None, None] & d[:, None] & d[None]
+        return score.masked_fill(same, -1).flatten(1).amax(1).float()
 
     def accept(self, confidence: Tensor) -> Tensor:
         """(B,) bool: ``confidence >= threshold``."""
