@@ -107,6 +107,11 @@ class RegFormerConfig:
     bev_retry_below: float = 0.5
     """The far search runs where the first search's overlap per structure cell of the smaller map is below this."""
     bev_far_candidates: int = 6
+    bev_far_judge: str = "overlap"
+    """How the far search chooses among its candidates and the first search's result:
+    ``overlap`` (the most structure laid onto itself) or ``confidence`` (the best-scored by the
+    network's :class:`lidarreg.layers.confidence.PoseConfidence`: the placement without a rival;
+    ``BEVPoseSearch(judge=...)``)."""
     head_mlp: tuple[int, ...] = (128, 64)
     refine_windows: tuple[tuple[int, int], ...] = ((11, 41), (7, 25), (5, 15))
     refine_k_target: tuple[int, ...] = (10, 6, 6)
@@ -178,6 +183,8 @@ class RegFormerConfig:
             raise ValueError(f"refine_start_noise must be (metres, degrees) >= 0, got {self.refine_start_noise!r}")
         if self.bev_tilt not in ("ground", "given"):
             raise ValueError(f"bev_tilt must be 'ground' or 'given', got {self.bev_tilt!r}")
+        if self.bev_far_judge not in ("overlap", "confidence"):
+            raise ValueError(f"bev_far_judge must be 'overlap' or 'confidence', got {self.bev_far_judge!r}")
         if self.rows not in (None, "elevation", "ring"):
             raise ValueError(f"rows must be None, 'elevation' or 'ring', got {self.rows!r}")
         for name in ("backbone_kwargs", "association_kwargs"):

@@ -67,12 +67,14 @@ class RegFormer(RegistrationModel, nn.Module):
             self.pose_head = ProcrustesPoseHead(me_channels, ch[3], mlp=head_mlp)
         else:
             self.pose_head = PoseHead(me_channels, ch[3], mlp=head_mlp)
+        self.confidence = PoseConfidence(cell=c.bev_cell, extent=c.bev_extent, min_height=c.bev_min_height)
         self.coarse_search = (
             BEVPoseSearch(cell=c.bev_cell, extent=c.bev_extent, max_shift=c.bev_max_shift,
                           yaw_range_deg=c.bev_yaw_range_deg, yaw_step_deg=c.bev_yaw_step_deg,
                           min_height=c.bev_min_height, tilt=c.bev_tilt, far_shift=c.bev_far_shift,
                           far_cell=c.bev_far_cell, far_extent=c.bev_far_extent, retry_below=c.bev_retry_below,
-                          far_candidates=c.bev_far_candidates)
+                          far_candidates=c.bev_far_candidates,
+                          judge=self.confidence if c.bev_far_judge == "confidence" else None)
             if c.coarse_pose == "bev_search" else None
         )
         self.refiner = PWCPoseRefiner(
@@ -82,7 +84,6 @@ class RegFormer(RegistrationModel, nn.Module):
             robust_scale=c.refine_robust_scale, area_range=c.refine_area_range, planes=c.refine_planes,
             backend=c.ops_backend,
         )
-        self.confidence = PoseConfidence(cell=c.bev_cell, extent=c.bev_extent, min_height=c.bev_min_height)
         self.criterion = RegistrationLoss(alpha=c.loss_alpha, k_t_init=c.loss_k_t, k_r_init=c.loss_k_r,
                                           sign_invariant=c.loss_sign_invariant)
 

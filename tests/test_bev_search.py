@@ -273,3 +273,45 @@ def test_the_far_search_finds_what_the_first_cannot(t):
     assert all(torch.equal(a, b) for a, b in zip(_run(near, src, tgt), _run(far, src, tgt)))
     with pytest.raises(ValueError, match="far_shift"):
         BEVPoseSearch(far_shift=-1.0)
+
+
+class _Judge(torch.nn.Module):
+    """Scores poses by a given function of them and records what it was asked."""
+
+    def __init__(self, fn):
+        super().__init__()
+        self.fn, self.seen = fn, []
+
+    def forward(self, src_xyz, src_mask, tgt_xyz, tgt_mask, transform):
+        self.seen.append(transform.clone())
+        return self.fn(transform)
+
+
+def test_a_judge_chooses_among_the_far_candidates():
+    from lidarreg.geometry import se3_from_qt
+    from lidarreg.layers.confidence import PoseConfidence
+
+    src, tgt, T = _pair(7, 12.0, (28.0, 6.0))
+    # the confidence as the judge: the right pose
+    q, t, _ = _run(BEVPoseSearch(far_shift=40.0, judge=PoseConfidence()), src, tgt)
+    assert (t[0, :2] - T[:2, 3]).norm() < 0.5 and rre_deg(quat_to_matrix(q), T[None, :3, :3]) < 1.0
+    # the judge sees the first search's placement and the far search's six, and its choice is taken
+    far_from_truth = lambda M: -(M[:, :2, 3] - T[:2, 3]).norm(dim=1)  # noqa: E731
+    for fn, pick in ((far_from_truth, torch.argmax), (far_from_truth, torch.argmin)):
+        judge = _Judge(fn if pick is torch.argmax else (lambda M: -far_from_truth(M)))
+        q, t, _ = _run(BEVPoseSearch(far_shift=40.0, judge=judge), src, tgt)
+        (cands,) = judge.seen
+        assert cands.shape == (7, 4, 4)
+        chosen = cands[pick(far_from_truth(cands))]
+        assert torch.allclose(se3_from_qt(q, t)[0], chosen, atol=1e-5)
+    # without a judge: the most structure laid onto itself (the right pose here too), and a pair
+    # the first search registers surely never asks the judge
+    q, t, _ = _run(BEVPoseSearch(far_shift=40.0), src, tgt)
+    assert (t[0, :2] - T[:2, 3]).norm() < 0.5
+    judge = _Judge(far_from_truth)
+    src, tgt, _ = _pair(3, 7.0, (-9.5, 1.2))
+    assert all(torch.equal(a, b) for a, b in zip(_run(BEVPoseSearch(), src, tgt),
+                                                 _run(BEVPoseSearch(far_shift=40.0, judge=judge), src, tgt)))
+    assert judge.seen == []
+    with pytest.raises(TypeError, match="judge"):
+        BEVPoseSearch(judge=3.0)

@@ -180,6 +180,12 @@ class BEVPoseSearch(nn.Module):
             by the smaller map's structure cells, is below this.
         far_candidates: the far search refines the peaks of this many of the best coarse yaws
             (a street seen from far looks alike turned by 90 or 180 degrees on coarse maps).
+        judge: how the far search chooses among its candidates and the first search's result:
+            None, the placement that lays the most structure onto itself (overlap per structure
+            cell of the smaller map); or a module that scores source -> target poses,
+            ``judge(src_xyz, src_mask, tgt_xyz, tgt_mask, transform (B, 4, 4)) -> (B,)``
+            (e.g. :class:`lidarreg.layers.confidence.PoseConfidence`: the placement without a
+            rival), and the best-scored is taken.
 
     ``forward(src_xyz (B, N, 3), src_mask (B, N), tgt_xyz (B, M, 3), tgt_mask (B, M), q (B, 4))``
     returns a :class:`BEVSearchOutput` ``(q (B, 4), t (B, 3), score (B,))`` such that
@@ -192,8 +198,11 @@ class BEVPoseSearch(nn.Module):
     def __init__(self, cell: float = 1.0, extent: float = 40.0, max_shift: float = 16.0,
                  yaw_range_deg: float = 180.0, yaw_step_deg: float = 1.5, min_height: float = 0.3,
                  tilt: str = "ground", far_shift: float = 0.0, far_cell: float = 2.0, far_extent: float = 60.0,
-                 retry_below: float = 0.5, far_candidates: int = 6) -> None:
+                 retry_below: float = 0.5, far_candidates: int = 6, judge: nn.Module | None = None) -> None:
         super().__init__()
+        if judge is not None and not callable(judge):
+            raise TypeError(f"BEVPoseSearch: judge must be None or a module scoring poses, got {type(judge).__name__}")
+        self.judge = judge
         if tilt not in ("ground", "given"):
             raise ValueError(f"BEVPoseSearch: tilt must be 'ground' or 'given', got {tilt!r}")
         self.tilt = tilt
@@ -279,7 +288,7 @@ class BEVPoseSearch(nn.Module):
     def _far(self, smap: Tensor, tmap: Tensor, yaw: Tensor) -> _Placement:
         """The far search on (B, G, G) fine maps over ``[-far_extent, far_extent)``: the whole
         circle on the coarse maps (``far_cell``, max-pooled), then the fine maps around each of
-        the best coarse yaws' peaks; the placement whose fine overlap is the largest."""
+        the best coarse yaws' peaks: the fine placement of each, (B, K) fields."""
         f = max(int(round(self.far_cell / self.cell)), 1)
         coarse_s = torch.nn.functional.max_pool2d(smap[:, None], f)[:, 0]
         coarse_t = torch.nn.functional.max_pool2d(tmap[:, None], f)[:, 0]
@@ -292,8 +301,7 @@ class BEVPoseSearch(nn.Module):
         centre = torch.round(coarse.shift.reshape(B * K, 2) / self.cell).long()
         fine = self._correlate(rep(smap), rep(tmap), coarse.psi.reshape(-1), self.fine_yaw_offsets, cell=self.cell,
                                shift_cells=f + 1, circular=False, centre=centre)
-        pick = fine.normalised.view(B, K).argmax(1) + torch.arange(B, device=smap.device) * K
-        return _Placement(*(v[pick] for v in fine))
+        return _Placement(*(v.view(B, K, *v.shape[1:]) for v in fine))
 
     @torch.no_grad()
     def _search(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
@@ -327,15 +335,25 @@ class BEVPoseSearch(nn.Module):
         if self.far_shift_cells:
             unsure = (found.normalised < self.retry_below).nonzero().squeeze(1)
             if unsure.numel():
-                far = self._far(smap[unsure], tmap[unsure], yaw[unsure])
-                better = far.normalised > found.normalised[unsure]
-                take = unsure[better]
+                far = self._far(smap[unsure], tmap[unsure], yaw[unsure])  # (U, K)
+                # the candidates: the first search's placement, then the far search's
+                cand = _Placement(*(torch.cat([a[unsure, None], b], 1) for a, b in zip(found, far)))  # (U, K + 1)
+                if self.judge is None:  # the most structure laid onto itself (the first search on a tie)
+                    pick = cand.normalised.argmax(1)
+                else:
+                    U, K1 = cand.psi.shape
+                    rep = lambda x: x[unsure].repeat_interleave(K1, 0)  # noqa: E731
+                    rot, t = _levelled_pose(cand.psi.reshape(-1), cand.shift.reshape(-1, 2), rep(src_level),
+                                            rep(tgt_level), rep(height))
+                    T = torch.cat([torch.cat([rot, t[..., None]], 2),
+                                   torch.tensor([0.0, 0.0, 0.0, 1.0], device=rot.device).expand(U * K1, 1, 4)], 1)
+                    pick = self.judge(rep(src_xyz).float(), rep(src_mask), rep(tgt_xyz).float(), rep(tgt_mask),
+                                      T).view(U, K1).argmax(1)
+                u = torch.arange(unsure.numel(), device=pick.device)
                 psi, shift, best = psi.clone(), shift.clone(), best.clone()
-                psi[take], shift[take], best[take] = far.psi[better], far.shift[better], far.best[better]
-        t = torch.cat([shift, height[:, None]], -1)
-        # source -> target: undo the target's levelling after the levelled motion
-        rot = tgt_level.transpose(1, 2) @ _rot_z(psi) @ src_level
-        return psi - yaw, rot, (tgt_level.transpose(1, 2) @ t[..., None])[..., 0], best, levelled
+                psi[unsure], shift[unsure], best[unsure] = cand.psi[u, pick], cand.shift[u, pick], cand.best[u, pick]
+        rot, t = _levelled_pose(psi, shift, src_level, tgt_level, height)
+        return psi - yaw, rot, t, best, levelled
 
     def forward(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
                 q: Tensor) -> BEVSearchOutput:
@@ -366,6 +384,16 @@ def _for_both(fn, src: Tensor, src_mask: Tensor, tgt: Tensor, tgt_mask: Tensor):
     if isinstance(out, tuple):
         return type(out)(*(v[:B] for v in out)), type(out)(*(v[B:] for v in out))
     return out[:B], out[B:]
+
+
+def _levelled_pose(psi: Tensor, shift: Tensor, src_level: Tensor, tgt_level: Tensor,
+                   height: Tensor) -> tuple[Tensor, Tensor]:
+    """The source -> target pose of a levelled placement: yaws (B,), shifts (B, 2), levelling
+    rotations (B, 3, 3) of both scans, ground height differences (B,) -> rotations (B, 3, 3)
+    and translations (B, 3) (the target's levelling undone after the levelled motion)."""
+    t = torch.cat([shift, height[:, None]], -1)
+    rot = tgt_level.transpose(1, 2) @ _rot_z(psi) @ src_level
+    return rot, (tgt_level.transpose(1, 2) @ t[..., None])[..., 0]
 
 
 def _rot_z(yaw: Tensor) -> Tensor:
