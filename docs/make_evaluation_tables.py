@@ -4,8 +4,8 @@ validation set, far pairs, and the example table of ``lidarreg eval``.
 Every row is given for the bundled network and for its BEV search alone (``bev-search``, no
 learned weight) on the same pairs:
 
-* ``hard``: the calibration and the held-out drives of :mod:`lidarreg.evaluation.hard_set`
-  (seeds 6000-6003, 6100-6103): RR, the AUROC of the confidence against success, and the
+* ``hard``: the calibration and the two held-out sets of drives of
+  :mod:`lidarreg.evaluation.hard_set` (seeds 6000-6003, 6100-6103, 6300-6303): RR, the AUROC of the confidence against success, and the
   shares of successes and failures accepted at the default threshold, per set and per kind;
 * ``far``: a held-out drive (seed 6200, 200 frames), pairs 20-40 m apart in both orders
   (every 7th frame with the frames 20-40 m from it, 15 of them spread over the distances),
@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 from lidarreg.evaluation.baselines import estimate  # noqa: E402
 from lidarreg.evaluation.harness import evaluate, get_method, open_kitti  # noqa: E402
-from lidarreg.evaluation.hard_set import CALIBRATION_SEEDS, TEST_SEEDS, hard_pairs  # noqa: E402
+from lidarreg.evaluation.hard_set import CALIBRATION_SEEDS, SECOND_TEST_SEEDS, TEST_SEEDS, hard_pairs  # noqa: E402
 from lidarreg.evaluation.metrics import registration_errors, summarize_confidence  # noqa: E402
 
 METHODS = (("bundled network", "pretrained"), ("BEV search alone", "bev-search"))
@@ -67,7 +67,9 @@ def hard(cache: Path) -> None:
     print("| set | method | pairs | RR | AUROC | successes accepted | failures accepted |")
     print("|---|---|---|---|---|---|---|")
     kinds: dict[str, dict] = {}
-    for set_name, seeds in (("calibration (6000-6003)", CALIBRATION_SEEDS), ("held out (6100-6103)", TEST_SEEDS)):
+    sets = (("calibration (6000-6003)", CALIBRATION_SEEDS), ("held out (6100-6103)", TEST_SEEDS),
+            ("second held out (6300-6303)", SECOND_TEST_SEEDS))
+    for set_name, seeds in sets:
         pairs = hard_pairs(seeds, cache_dir=cache / "hard")
         for label, spec in METHODS:
             ok, conf, acc = _scored(get_method(spec), pairs)

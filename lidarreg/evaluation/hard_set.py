@@ -14,7 +14,9 @@ on must hold wrong poses of every kind a user meets, not only the easy 10-frame 
 
 Seeds are used for nothing else in the project (training draws 62-bit world seeds, the
 validation 2000-2009, the demo 1000, the card 1000-1004): :data:`CALIBRATION_SEEDS` choose
-the confidence threshold, :data:`TEST_SEEDS` are held out to check it (docs/evaluation.md).
+the confidence threshold, :data:`TEST_SEEDS` are held out to check it, and
+:data:`SECOND_TEST_SEEDS` are a second held-out set, drawn after the confidence's settings were
+chosen (docs/evaluation.md).
 Scans are cached on disk (``cache_dir``) as the training's scan cache.
 """
 
@@ -29,12 +31,15 @@ from typing import Any, Sequence
 
 import numpy as np
 
-__all__ = ["CALIBRATION_SEEDS", "GAPS", "HardPair", "SPARSE_WORLD", "TEST_SEEDS", "hard_pairs"]
+__all__ = ["CALIBRATION_SEEDS", "GAPS", "HardPair", "SECOND_TEST_SEEDS", "SPARSE_WORLD", "TEST_SEEDS", "hard_pairs"]
 
 #: (normal drives, drives of the sparse city) of the calibration: they chose the threshold
 CALIBRATION_SEEDS: tuple[tuple[int, ...], tuple[int, ...]] = ((6000, 6001, 6002), (6003,))
 #: (normal drives, drives of the sparse city) of the held-out test of the threshold
 TEST_SEEDS: tuple[tuple[int, ...], tuple[int, ...]] = ((6100, 6101, 6102), (6103,))
+#: a second held-out set, drawn after the confidence's rival factor and threshold were chosen
+#: (the first held-out set's numbers were printed beside the calibration's while they were)
+SECOND_TEST_SEEDS: tuple[tuple[int, ...], tuple[int, ...]] = ((6300, 6301, 6302), (6303,))
 #: frame gaps of the ``gap-K`` pairs
 GAPS: tuple[int, ...] = (10, 20, 40, 60, 80)
 #: the anchor frames of every drive's gaps
@@ -92,7 +97,8 @@ def hard_pairs(seeds: tuple[Sequence[int], Sequence[int]] = CALIBRATION_SEEDS, *
     """The pairs of the set (see the module docstring).
 
     Args:
-        seeds: ``(normal drives, sparse drives)``; :data:`CALIBRATION_SEEDS` or :data:`TEST_SEEDS`.
+        seeds: ``(normal drives, sparse drives)``; :data:`CALIBRATION_SEEDS`, :data:`TEST_SEEDS` or
+            :data:`SECOND_TEST_SEEDS`.
         sensor: a simulator preset.
         gaps: the frame gaps.
         cache_dir: folder of the scan cache (None: simulate every time).
