@@ -134,20 +134,20 @@ def real(cache: Path) -> None:
     """The confidence on the real scans of ../shared/data (test data: checked, never used to choose)."""
     from lidarreg.evaluation.baselines import make_baseline
     from lidarreg.evaluation.ground_truth import refine_ground_truth
-    from lidarreg.io import read_points
+    from tests.realdata import DATA, real_scans
 
-    data = ROOT.parent / "shared" / "data"
-    if not data.is_dir():
-        print(f"the real scans are not there ({data})")
+    if not DATA.is_dir():
+        print(f"the real scans are not there ({DATA})")
         return
-    kitti = [read_points(data / "kitti_hdl64_6frames" / f"{i:06d}.bin") for i in range(6)]
-    others = {"nuScenes": read_points(next((data / "nuscenes_sweep").iterdir())),
-              "Argoverse 1": read_points(next((data / "argoverse1_sweep").glob("*.ply"))),
-              "Argoverse 2": read_points(sorted((data / "av2_pair" / "sensors" / "lidar").glob("*.feather"))[0]),
-              "fast_gicp": read_points(sorted((data / "fastgicp_pcd").glob("*.pcd"))[0])}
-    apart = [("KITTI", n) for n in others] + [("Argoverse 2", "fast_gicp"), ("nuScenes", "Argoverse 2"),
-                                              ("Argoverse 1", "fast_gicp")]
-    scans = {"KITTI": kitti[0], **others}
+    loaded = real_scans()  # every scan once, Argoverse 2 in its lidar's frame
+    kitti = [p for name, p, _, _ in loaded if name.startswith("kitti/")]
+    first = {}
+    for name, p, _, _ in loaded:
+        first.setdefault(name.split("/")[0], p)
+    scans = {"KITTI": first["kitti"], "nuScenes": first["nuscenes"], "Argoverse 1": first["argoverse1"],
+             "Argoverse 2": first["av2"], "fast_gicp": first["fastgicp"]}
+    apart = [("KITTI", n) for n in list(scans)[1:]] + [("Argoverse 2", "fast_gicp"), ("nuScenes", "Argoverse 2"),
+                                                        ("Argoverse 1", "fast_gicp")]
     gicp = make_baseline("gicp")
     init = np.eye(4)
     for k in range(5):  # consecutive frames: GICP converges

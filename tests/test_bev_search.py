@@ -297,8 +297,8 @@ def test_a_judge_chooses_among_the_far_candidates():
     assert (t[0, :2] - T[:2, 3]).norm() < 0.5 and rre_deg(quat_to_matrix(q), T[None, :3, :3]) < 1.0
     # the judge sees the first search's placement and the far search's six, and its choice is taken
     far_from_truth = lambda M: -(M[:, :2, 3] - T[:2, 3]).norm(dim=1)  # noqa: E731
-    for fn, pick in ((far_from_truth, torch.argmax), (far_from_truth, torch.argmin)):
-        judge = _Judge(fn if pick is torch.argmax else (lambda M: -far_from_truth(M)))
+    for sign, pick in ((1.0, torch.argmax), (-1.0, torch.argmin)):  # the nearest to the truth, the farthest
+        judge = _Judge(lambda M, sign=sign: sign * far_from_truth(M))
         q, t, _ = _run(BEVPoseSearch(far_shift=40.0, judge=judge), src, tgt)
         (cands,) = judge.seen
         assert cands.shape == (7, 4, 4)

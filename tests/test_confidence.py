@@ -73,11 +73,11 @@ def test_few_cells_cannot_score_high_by_chance():
     assert _conf(PoseConfidence(prior=0.0), pole, pole, torch.eye(4)) == 0.5
 
 
-def _facades(starts_left, starts_right, length: float = 3.0, lateral: float = 6.0) -> torch.Tensor:
+def _facades(starts, length: float = 3.0, lateral: float = 6.0) -> torch.Tensor:
     """Houses ``length`` m long along x (starting at the given x, metres) and 2 m deep on both
     sides of a street."""
     z = np.linspace(-1.7, 2.0, 8)
-    pts = [[x0 + dx, side * (lateral + dy), h] for side, starts in ((1.0, starts_left), (-1.0, starts_right))
+    pts = [[x0 + dx, side * (lateral + dy), h] for side in (1.0, -1.0)
            for x0 in starts for dx in np.arange(0.25, length, 0.5) for dy in (0.25, 1.25) for h in z]
     return torch.tensor(pts, dtype=torch.float32)
 
@@ -119,7 +119,7 @@ def test_rivals_are_the_best_placements_away_from_the_pose():
 def test_a_pose_with_an_equal_rival_loses_half_its_share():
     # a street of identical facades every 8 m: the pose one house off lays as much structure as the truth
     regular = np.arange(-36.0, 36.0, 8.0) + 0.3
-    street = _facades(regular, regular)
+    street = _facades(regular)
     part = street[street[:, 0].abs() < 21.0]  # the source sees the middle houses only
     T = torch.eye(4)
     share = _conf(PoseConfidence(rival_shift=0.0), part, street, T)

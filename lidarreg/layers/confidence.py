@@ -144,12 +144,10 @@ class PoseConfidence(nn.Module):
         the moved source's map turned about the map's centre (the target's sensor) by every
         ``rival_yaws`` and shifted by whole cells within ``rival_shift``, less the placements
         within ``exclude_yaw_deg`` and ``exclude_shift`` of the pose (the pose itself)."""
-        B = smap.shape[0]
-        rotated = rotate_structure_map(smap, self.rival_yaws.to(smap.device).expand(B, -1))
-        S = self.rival_cells
-        score = shift_overlap(tmap > 0, rotated, S)  # (B, Y, 2S + 1, 2S + 1)
+        yaws, S = self.rival_yaws.to(smap.device), self.rival_cells
+        score = shift_overlap(tmap > 0, rotate_structure_map(smap, yaws.expand(smap.shape[0], -1)), S)  # (B, Y, 2S+1, 2S+1)
         d = torch.arange(-S, S + 1, device=smap.device).abs() <= self.exclude_cells
-        same = (self.rival_yaws.to(smap.device).abs() < self.exclude_yaw)[:, None, None] & d[:, None] & d[None]
+        same = (yaws.abs() < self.exclude_yaw)[:, None, None] & d[:, None] & d[None]
         return score.masked_fill(same, -1).flatten(1).amax(1).float()
 
     def accept(self, confidence: Tensor) -> Tensor:
