@@ -282,9 +282,9 @@ class _Judge(torch.nn.Module):
         super().__init__()
         self.fn, self.seen = fn, []
 
-    def forward(self, src_xyz, src_mask, tgt_xyz, tgt_mask, transform):
-        self.seen.append(transform.clone())
-        return self.fn(transform)
+    def forward(self, src_xyz, src_mask, tgt_xyz, tgt_mask, transforms):
+        self.seen.append(transforms.clone())
+        return self.fn(transforms.flatten(0, 1)).view(transforms.shape[:2])
 
 
 def test_a_judge_chooses_among_the_far_candidates():
@@ -301,7 +301,8 @@ def test_a_judge_chooses_among_the_far_candidates():
         judge = _Judge(lambda M, sign=sign: sign * far_from_truth(M))
         q, t, _ = _run(BEVPoseSearch(far_shift=40.0, judge=judge), src, tgt)
         (cands,) = judge.seen
-        assert cands.shape == (7, 4, 4)
+        assert cands.shape == (1, 7, 4, 4)  # one pair, seven candidates
+        cands = cands[0]
         chosen = cands[pick(far_from_truth(cands))]
         assert torch.allclose(se3_from_qt(q, t)[0], chosen, atol=1e-5)
     # without a judge: the most structure laid onto itself (the right pose here too), and a pair

@@ -132,6 +132,23 @@ def test_a_pose_with_an_equal_rival_loses_half_its_share():
     assert share > 0.8 and _conf(PoseConfidence(), src, tgt, T) == share
 
 
+def test_candidates_of_a_pair_score_as_pairs_of_their_own():
+    src, tgt, T = _pair(3, 7.0, (-9.5, 1.2))
+    pc = PoseConfidence()
+    cands = torch.stack([T, _moved(T, 6.0), _moved(T, yaw=90.0), _moved(T, 0.4, -0.3, 0.5)])
+    bad = cands[1].clone()
+    bad[0, 3] = float("nan")
+    cands = torch.cat([cands, bad[None]])
+    ones = lambda x: torch.ones(x.shape[:2], dtype=torch.bool)  # noqa: E731
+    s, t = src[None], tgt[None]
+    scores = pc(s, ones(s), t, ones(t), cands[None])
+    assert scores.shape == (1, 5)
+    assert torch.equal(scores[0], torch.tensor([_conf(pc, src, tgt, c) for c in cands]))
+    assert int(scores.argmax()) == 0 and scores[0, 4] == 0.0
+    with pytest.raises(ValueError, match=r"\(B, K, 4, 4\)"):
+        pc(s, ones(s), t, ones(t), cands[None, :, :3])
+
+
 def test_rival_settings_are_checked():
     for bad in (dict(rival_shift=-1.0), dict(rival_yaw_step_deg=0.0), dict(margin=0.0), dict(exclude_shift=-1.0)):
         with pytest.raises(ValueError, match="rival_shift"):

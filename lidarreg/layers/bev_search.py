@@ -182,8 +182,8 @@ class BEVPoseSearch(nn.Module):
             (a street seen from far looks alike turned by 90 or 180 degrees on coarse maps).
         judge: how the far search chooses among its candidates and the first search's result:
             None, the placement that lays the most structure onto itself (overlap per structure
-            cell of the smaller map); or a module that scores source -> target poses,
-            ``judge(src_xyz, src_mask, tgt_xyz, tgt_mask, transform (B, 4, 4)) -> (B,)``
+            cell of the smaller map); or a module that scores candidate source -> target poses,
+            ``judge(src_xyz, src_mask, tgt_xyz, tgt_mask, transforms (B, K, 4, 4)) -> (B, K)``
             (e.g. :class:`lidarreg.layers.confidence.PoseConfidence`: the placement without a
             rival), and the best-scored is taken.
 
@@ -347,8 +347,8 @@ class BEVPoseSearch(nn.Module):
                                             rep(tgt_level), rep(height))
                     T = torch.cat([torch.cat([rot, t[..., None]], 2),
                                    torch.tensor([0.0, 0.0, 0.0, 1.0], device=rot.device).expand(U * K1, 1, 4)], 1)
-                    pick = self.judge(rep(src_xyz).float(), rep(src_mask), rep(tgt_xyz).float(), rep(tgt_mask),
-                                      T).view(U, K1).argmax(1)
+                    pick = self.judge(src_xyz[unsure].float(), src_mask[unsure], tgt_xyz[unsure].float(),
+                                      tgt_mask[unsure], T.view(U, K1, 4, 4)).argmax(1)
                 u = torch.arange(unsure.numel(), device=pick.device)
                 psi, shift, best = psi.clone(), shift.clone(), best.clone()
                 psi[unsure], shift[unsure], best[unsure] = cand.psi[u, pick], cand.shift[u, pick], cand.best[u, pick]

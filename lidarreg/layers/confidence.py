@@ -78,7 +78,8 @@ class PoseConfidence(nn.Module):
 
     ``forward(src_xyz (B, N, 3), src_mask (B, N), tgt_xyz (B, M, 3), tgt_mask (B, M),
     transform (B, 4, 4))`` returns the (B,) float confidence; no gradient flows (a score of
-    the estimate, not a loss). ``accept(confidence (B,))`` returns the (B,) bool decision.
+    the estimate, not a loss). ``transform (B, K, 4, 4)``, K candidate poses of every pair,
+    returns (B, K) (the target's map is drawn once per pair). ``accept(confidence (B,))`` returns the (B,) bool decision.
     """
 
     def __init__(self, cell: float = 1.0, extent: float = 40.0, min_height: float = 0.3,
@@ -119,16 +120,22 @@ class PoseConfidence(nn.Module):
         """See the class docstring."""
         check_cloud_pair(src_xyz, src_mask, tgt_xyz, tgt_mask)
         B = src_xyz.shape[0]
-        if transform.shape != (B, 4, 4) or tgt_xyz.shape[0] != B:
-            raise ValueError(f"transform must be (B, 4, 4) with B = {B} and the clouds one batch, got transform "
-                             f"{tuple(transform.shape)}, source {tuple(src_xyz.shape)}, target {tuple(tgt_xyz.shape)}")
-        T = transform.detach().float()
+        if transform.shape[-2:] != (4, 4) or transform.ndim not in (3, 4) or transform.shape[0] != B \
+                or tgt_xyz.shape[0] != B:
+            raise ValueError(f"transform must be (B, 4, 4) or (B, K, 4, 4) with B = {B} and the clouds one batch, "
+                             f"got transform {tuple(transform.shape)}, source {tuple(src_xyz.shape)}, "
+                             f"target {tuple(tgt_xyz.shape)}")
+        K = transform.shape[1] if transform.ndim == 4 else 1  # candidates per pair: the target's map once
+        T = transform.detach().float().reshape(B * K, 4, 4)
         finite = torch.isfinite(T).flatten(1).all(1)
         T = torch.where(finite[:, None, None], T, torch.eye(4, device=T.device).expand_as(T))
-        moved = src_xyz.detach().float() @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
+        src = src_xyz.detach().float().repeat_interleave(K, 0) if K > 1 else src_xyz.detach().float()
+        moved = src @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
         kw = dict(cell=self.cell, extent=self.extent, min_height=self.min_height)
-        smap = bev_structure_map(moved, src_mask, **kw)
+        smap = bev_structure_map(moved, src_mask.repeat_interleave(K, 0) if K > 1 else src_mask, **kw)
         tmap = bev_structure_map(tgt_xyz, tgt_mask, **kw)
+        if K > 1:
+            tmap = tmap.repeat_interleave(K, 0)
         k = 2 * self.tolerance + 1
         near = torch.nn.functional.max_pool2d(tmap[:, None], k, stride=1, padding=self.tolerance)[:, 0]
         overlap = (smap * near).flatten(1).sum(1)
@@ -136,7 +143,8 @@ class PoseConfidence(nn.Module):
         conf = (overlap / (smaller + self.prior).clamp_min(1e-6)).clamp(0.0, 1.0)
         if self.rival_cells:
             conf = conf * (overlap / (self.margin * self.rivals(smap, near).clamp_min(1.0))).clamp(max=1.0)
-        return torch.where(finite, conf, torch.zeros_like(conf))
+        conf = torch.where(finite, conf, torch.zeros_like(conf))
+        return conf.view(B, K) if transform.ndim == 4 else conf
 
     def rivals(self, smap: Tensor, tmap: Tensor) -> Tensor:
         """The largest overlap of the rival placements: (B, G, G) structure maps of the moved
