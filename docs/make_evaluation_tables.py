@@ -4,12 +4,14 @@ validation set, far pairs, and the example table of ``lidarreg eval``.
 Every row is given for the bundled network and for its BEV search alone (``bev-search``, no
 learned weight) on the same pairs:
 
-* ``hard``: the calibration and the two held-out sets of drives of
-  :mod:`lidarreg.evaluation.hard_set` (seeds 6000-6003, 6100-6103, 6300-6303): RR, the AUROC of the confidence against success, and the
-  shares of successes and failures accepted at the default threshold, per set and per kind;
-* ``far``: a held-out drive (seed 6200, 200 frames), pairs 20-40 m apart in both orders
-  (every 7th frame with the frames 20-40 m from it, 15 of them spread over the distances),
-  and ``lidarreg eval --protocol min-distance:10`` / ``min-distance:20`` on the same drive;
+* ``hard``: the calibration and the three held-out sets of drives of
+  :mod:`lidarreg.evaluation.hard_set` (seeds 6000-6003, 6100-6103, 6300-6303, 6400-6403): RR,
+  the AUROC of the confidence against success, and the shares of successes and failures
+  accepted at the default threshold, per set, and per kind on the first held-out set;
+* ``far``: two held-out drives (seeds 6200 and 6500, 200 frames each), pairs 20-40 m apart in
+  both orders (every 7th frame with the frames 20-40 m from it, 15 of them spread over the
+  distances), and ``lidarreg eval --protocol min-distance:10`` / ``min-distance:20`` on the same
+  drives;
 * ``real``: the confidence on the real scans of ``../shared/data`` (test data, only checked):
   the 30 ordered pairs of the six KITTI scans, pairs of scans that do not overlap (KITTI,
   nuScenes, Argoverse 1 and 2, fast_gicp against each other, both orders), and the KITTI pair
@@ -38,10 +40,13 @@ sys.path.insert(0, str(ROOT))
 
 from lidarreg.evaluation.baselines import estimate  # noqa: E402
 from lidarreg.evaluation.harness import evaluate, get_method, open_kitti  # noqa: E402
-from lidarreg.evaluation.hard_set import CALIBRATION_SEEDS, SECOND_TEST_SEEDS, TEST_SEEDS, hard_pairs  # noqa: E402
+from lidarreg.evaluation.hard_set import (CALIBRATION_SEEDS, SECOND_TEST_SEEDS, TEST_SEEDS,  # noqa: E402
+                                         THIRD_TEST_SEEDS, hard_pairs)
 from lidarreg.evaluation.metrics import registration_errors, summarize_confidence  # noqa: E402
 
 METHODS = (("bundled network", "pretrained"), ("BEV search alone", "bev-search"))
+#: the far drives: 6200 (its far pairs prompted the far search's judge), 6500 (drawn after every choice)
+FAR_SEEDS = (6200, 6500)
 
 
 def _pct(x: float) -> str:
@@ -68,7 +73,7 @@ def hard(cache: Path) -> None:
     print("|---|---|---|---|---|---|---|")
     kinds: dict[str, dict] = {}
     sets = (("calibration (6000-6003)", CALIBRATION_SEEDS), ("held out (6100-6103)", TEST_SEEDS),
-            ("second held out (6300-6303)", SECOND_TEST_SEEDS))
+            ("second held out (6300-6303)", SECOND_TEST_SEEDS), ("third held out (6400-6403)", THIRD_TEST_SEEDS))
     for set_name, seeds in sets:
         pairs = hard_pairs(seeds, cache_dir=cache / "hard")
         for label, spec in METHODS:
@@ -99,35 +104,37 @@ def _drive(cache: Path, seed: int, frames: int) -> Path:
 def far(cache: Path) -> None:
     from lidarreg.data.datasets import KITTIOdometry
 
-    path = _drive(cache, 6200, 200)
-    ds = KITTIOdometry(path)
-    P = ds.poses
-    cand = [(i, j) for i in range(0, len(ds), 7) for j in range(i + 1, len(ds))
-            if 20.0 <= np.linalg.norm(P[j, :3, 3] - P[i, :3, 3]) <= 40.0]
-    chosen = cand[:: max(1, len(cand) // 15)][:15]
-    print("| pairs (seed 6200) | method | RR | mean RTE / RRE (successes) | accepted (successes, failures) |")
+    print("| pairs | method | RR | mean RTE / RRE (successes) | accepted (successes, failures) |")
     print("|---|---|---|---|---|")
-    for label, spec in METHODS:
-        method = get_method(spec)
-        rows = []
-        for i, j in chosen:
-            for s, t in ((i, j), (j, i)):
-                e = estimate(method, ds[s].points, ds[t].points)
-                rte, rre = registration_errors(e.transform, np.linalg.inv(P[t]) @ P[s])
-                rows.append((rte[0], rre[0], e.accepted))
-        rte, rre, acc = (np.array(x) for x in zip(*rows))
-        ok = (rte < 2.0) & (rre < 5.0)
-        print(f"| 20-40 m apart, both orders ({len(rows)}) | {label} | {_pct(ok.mean())} | "
-              f"{rte[ok].mean():.3f} m / {rre[ok].mean():.3f} deg | {acc[ok].sum()}/{ok.sum()}, "
-              f"{acc[~ok].sum()}/{(~ok).sum()} |")
-    data = open_kitti(path)
-    for protocol in ("min-distance:10", "min-distance:20"):
+    for seed in FAR_SEEDS:
+        path = _drive(cache, seed, 200)
+        ds = KITTIOdometry(path)
+        P = ds.poses
+        cand = [(i, j) for i in range(0, len(ds), 7) for j in range(i + 1, len(ds))
+                if 20.0 <= np.linalg.norm(P[j, :3, 3] - P[i, :3, 3]) <= 40.0]
+        chosen = cand[:: max(1, len(cand) // 15)][:15]
         for label, spec in METHODS:
-            r = evaluate(data, protocol, get_method(spec))
-            s, c = r.summary, r.confidence
-            print(f"| eval {protocol} ({s.pairs}) | {label} | {_pct(s.rr)} | {s.rte_mean_success:.3f} m / "
-                  f"{s.rre_mean_success:.3f} deg | {c.accepted_successes * c.successes:.0f}/{c.successes}, "
-                  f"{(c.accepted_failures if c.failures else 0) * c.failures:.0f}/{c.failures} |")
+            method = get_method(spec)
+            rows = []
+            for i, j in chosen:
+                for s, t in ((i, j), (j, i)):
+                    e = estimate(method, ds[s].points, ds[t].points)
+                    rte, rre = registration_errors(e.transform, np.linalg.inv(P[t]) @ P[s])
+                    rows.append((rte[0], rre[0], e.accepted))
+            rte, rre, acc = (np.array(x) for x in zip(*rows))
+            ok = (rte < 2.0) & (rre < 5.0)
+            print(f"| seed {seed}: 20-40 m apart, both orders ({len(rows)}) | {label} | {_pct(ok.mean())} | "
+                  f"{rte[ok].mean():.3f} m / {rre[ok].mean():.3f} deg | {acc[ok].sum()}/{ok.sum()}, "
+                  f"{acc[~ok].sum()}/{(~ok).sum()} |")
+        data = open_kitti(path)
+        for protocol in ("min-distance:10", "min-distance:20"):
+            for label, spec in METHODS:
+                r = evaluate(data, protocol, get_method(spec))
+                s, c = r.summary, r.confidence
+                print(f"| seed {seed}: eval {protocol} ({s.pairs}) | {label} | {_pct(s.rr)} | "
+                      f"{s.rte_mean_success:.3f} m / {s.rre_mean_success:.3f} deg | "
+                      f"{c.accepted_successes * c.successes:.0f}/{c.successes}, "
+                      f"{(c.accepted_failures if c.failures else 0) * c.failures:.0f}/{c.failures} |")
 
 
 def real(cache: Path) -> None:

@@ -106,6 +106,9 @@ class RegFormerConfig:
     bev_far_extent: float = 60.0
     bev_retry_below: float = 0.5
     """The far search runs where the first search's overlap per structure cell of the smaller map is below this."""
+    bev_retry_confidence: float = 0.0
+    """With ``bev_far_judge = "confidence"``, the far search also runs where the confidence of the
+    first search's pose is below this (0: by ``bev_retry_below`` alone; ``BEVPoseSearch(retry_confidence=...)``)."""
     bev_far_candidates: int = 6
     bev_far_judge: str = "overlap"
     """How the far search chooses among its candidates and the first search's result:
@@ -145,6 +148,12 @@ class RegFormerConfig:
     (the level-3 loss keeps the unperturbed pose). Not in the paper."""
     output_level: int = 0
     """Which level's pose is ``output.transform`` (Table 9: 3, 2, 1 or 0)."""
+    refine_fallback_margin: Optional[float] = None
+    """Inference only: where the confidence (:class:`lidarreg.layers.confidence.PoseConfidence`)
+    of the coarse pose (level 3: the search's, with networks that search) beats that of the
+    ``output_level`` pose by more than this, ``output.transform`` is the coarse pose (None:
+    never). A guard against a refinement that moves a pose off the structure it laid onto
+    the target (docs/refinement.md). Not in the paper."""
     # --- loss (Sec. 3.8)
     loss_alpha: tuple[float, ...] = (0.2, 0.4, 0.8, 1.6)
     """Level weights, finest level first: the reference code gives 1.6 to the coarsest level
@@ -183,8 +192,13 @@ class RegFormerConfig:
             raise ValueError(f"refine_start_noise must be (metres, degrees) >= 0, got {self.refine_start_noise!r}")
         if self.bev_tilt not in ("ground", "given"):
             raise ValueError(f"bev_tilt must be 'ground' or 'given', got {self.bev_tilt!r}")
+        if self.refine_fallback_margin is not None and not (0.0 <= self.refine_fallback_margin <= 1.0):
+            raise ValueError(f"refine_fallback_margin must be None or in [0, 1], got {self.refine_fallback_margin!r}")
         if self.bev_far_judge not in ("overlap", "confidence"):
             raise ValueError(f"bev_far_judge must be 'overlap' or 'confidence', got {self.bev_far_judge!r}")
+        if self.bev_retry_confidence and self.bev_far_judge != "confidence":
+            raise ValueError(f"bev_retry_confidence={self.bev_retry_confidence} needs bev_far_judge='confidence' "
+                             f"(the confidence scores the first search's pose), got {self.bev_far_judge!r}")
         if self.rows not in (None, "elevation", "ring"):
             raise ValueError(f"rows must be None, 'elevation' or 'ring', got {self.rows!r}")
         for name in ("backbone_kwargs", "association_kwargs"):

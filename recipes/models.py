@@ -85,7 +85,7 @@ VARIANTS = [
      "correspondences", _BEV_PLANES,
      dict(coarse_pose="bev_search", refine_residual="procrustes", refine_solver="point_to_plane",
           refine_planes="input", refine_robust_scale=(0.15, 0.3, 0.6), refine_area_range=(5.0, 5.0, 5.0),
-          bev_far_judge="confidence",
+          bev_far_judge="confidence", bev_retry_confidence=0.3, bev_far_candidates=12, refine_fallback_margin=0.05,
           refine_match_radius=(0.5, 1.0, 2.0), refine_match_tangent=0.05)),
     ("regformer_kitti_bev", regformer_kitti,
      "RegFormer for KITTI, coarse yaw and translation by BEV structure search", _BEV, dict(coarse_pose="bev_search")),

@@ -74,7 +74,8 @@ class RegFormer(RegistrationModel, nn.Module):
                           min_height=c.bev_min_height, tilt=c.bev_tilt, far_shift=c.bev_far_shift,
                           far_cell=c.bev_far_cell, far_extent=c.bev_far_extent, retry_below=c.bev_retry_below,
                           far_candidates=c.bev_far_candidates,
-                          judge=self.confidence if c.bev_far_judge == "confidence" else None)
+                          judge=self.confidence if c.bev_far_judge == "confidence" else None,
+                          retry_confidence=c.bev_retry_confidence)
             if c.coarse_pose == "bev_search" else None
         )
         self.refiner = PWCPoseRefiner(
@@ -196,8 +197,15 @@ class RegFormer(RegistrationModel, nn.Module):
         transform = transforms[self.config.output_level]
         confidence = accepted = None
         if not (self.training or torch.compiler.is_compiling()):  # a score for the user (data-dependent: not traced)
-            confidence = self.confidence(_flat(src_xyz), src_mask.flatten(1), _flat(tgt_xyz), tgt_mask.flatten(1),
-                                         transform)
+            clouds = (_flat(src_xyz), src_mask.flatten(1), _flat(tgt_xyz), tgt_mask.flatten(1))
+            margin = self.config.refine_fallback_margin
+            if margin is None or self.config.output_level == 3:
+                confidence = self.confidence(*clouds, transform)
+            else:  # keep the coarse pose where the refined one lays clearly less structure onto the target
+                scores = self.confidence(*clouds, torch.stack([transform, transforms[3]], 1))  # (B, 2)
+                back = scores[:, 1] > scores[:, 0] + margin
+                transform = torch.where(back[:, None, None], transforms[3], transform)
+                confidence = torch.where(back, scores[:, 1], scores[:, 0])
             accepted = self.confidence.accept(confidence)
         return RegistrationOutput(transform=transform, poses=poses, transforms=transforms, attention=attention,
                                   confidence=confidence, accepted=accepted)

@@ -316,3 +316,27 @@ def test_a_judge_chooses_among_the_far_candidates():
     assert judge.seen == []
     with pytest.raises(TypeError, match="judge"):
         BEVPoseSearch(judge=3.0)
+
+
+def test_a_first_pose_the_judge_scores_low_sends_a_sure_pair_to_the_far_search():
+    import recipes
+    from lidarreg.geometry import se3_from_qt
+    from lidarreg.layers.confidence import PoseConfidence
+
+    src, tgt, _ = _pair(3, 7.0, (-9.5, 1.2))  # the first search registers it surely
+    near = _run(BEVPoseSearch(), src, tgt)
+    for score, searched in ((0.9, False), (0.1, True)):
+        judge = _Judge(lambda M, score=score: torch.full((M.shape[0],), score))
+        out = _run(BEVPoseSearch(far_shift=40.0, judge=judge, retry_confidence=0.3), src, tgt)
+        first, *rest = judge.seen
+        assert first.shape == (1, 1, 4, 4)  # the first search's pose, scored
+        assert torch.allclose(first[0, 0], se3_from_qt(near[0], near[1])[0], atol=1e-5)
+        assert [tuple(c.shape) for c in rest] == ([(1, 7, 4, 4)] if searched else [])
+        # equal scores: the first candidate, the first search's placement, is kept
+        assert all(torch.equal(a, b) for a, b in zip(near, out))
+    with pytest.raises(ValueError, match="retry_confidence needs a judge"):
+        BEVPoseSearch(far_shift=40.0, retry_confidence=0.3)
+    with pytest.raises(ValueError, match="retry_confidence must be in"):
+        BEVPoseSearch(far_shift=40.0, judge=PoseConfidence(), retry_confidence=1.5)
+    with pytest.raises(ValueError, match="bev_retry_confidence"):
+        recipes.create_model("regformer_pp_kitti_bev", bev_retry_confidence=0.3)  # judged by the overlap

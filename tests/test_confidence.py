@@ -316,6 +316,40 @@ def test_the_search_reads_every_point_not_only_the_projected_ones():
     assert seen[0][0] == (1, 32 * 512, 3)
 
 
+def test_the_fallback_keeps_the_coarse_pose_where_the_refined_one_lays_less_structure():
+    import lidarreg
+    import recipes
+    from lidarreg.geometry import se3_to_qt
+
+    sensor = lidarreg.Sensor(32, 512, 3.0, -25.0, 80.0, rows="elevation", name="small32x512")
+    src, tgt, T = _pair(3, 5.0, (4.0, 1.0))
+    start = se3_to_qt(T[None].float())  # the true pose as the coarse pose
+    flat = lambda img: (img.xyz.flatten(1, 2), img.mask.flatten(1))  # noqa: E731
+    for margin, shift in ((None, 6.0), (0.05, 6.0), (0.05, 0.0), (1.0, 6.0)):
+        torch.manual_seed(0)
+        net = recipes.create_model("regformer_pp_kitti_bev", sensor=sensor, refine_fallback_margin=margin).eval()
+        refine = net.refiner.forward
+
+        def moved(*a, refine=refine, shift=shift, **k):  # the refined poses, moved `shift` metres along x
+            out = refine(*a, **k)
+            out.poses[0] = (out.poses[0][0], out.poses[0][1] + torch.tensor([shift, 0.0, 0.0]))
+            return out
+
+        net.refiner.forward = moved
+        with torch.no_grad():
+            out = net([src], [tgt], init_pose=start)
+            coarse, refined = out.transforms[3], out.transforms[0]
+            s_img, t_img = net.project([src]), net.project([tgt])
+            c_ref, c_coarse = (float(net.confidence(*flat(s_img), *flat(t_img), X)[0]) for X in (refined, coarse))
+        assert torch.allclose(coarse, T[None].float(), atol=1e-4)
+        back = margin is not None and c_coarse > c_ref + margin
+        assert back == (margin == 0.05 and shift == 6.0), (margin, shift, c_ref, c_coarse)
+        assert torch.equal(out.transform, coarse if back else refined)
+        assert float(out.confidence[0]) == pytest.approx(c_coarse if back else c_ref, abs=1e-6)
+    with pytest.raises(ValueError, match="refine_fallback_margin"):
+        recipes.create_model("regformer_pp_kitti_bev", sensor=sensor, refine_fallback_margin=-0.1)
+
+
 def test_register_names_a_sensor_mismatch_with_the_retained_fraction():
     from pathlib import Path
 

@@ -16,7 +16,8 @@ Seeds are used for nothing else in the project (training draws 62-bit world seed
 validation 2000-2009, the demo 1000, the card 1000-1004): :data:`CALIBRATION_SEEDS` choose
 the confidence threshold, :data:`TEST_SEEDS` are held out to check it, and
 :data:`SECOND_TEST_SEEDS` are a second held-out set, drawn after the confidence's settings were
-chosen (docs/evaluation.md).
+chosen, and :data:`THIRD_TEST_SEEDS` a third, drawn after the refinement's fallback and the far
+search's retry were chosen (docs/evaluation.md).
 Scans are cached on disk (``cache_dir``) as the training's scan cache.
 """
 
@@ -31,7 +32,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-__all__ = ["CALIBRATION_SEEDS", "GAPS", "HardPair", "SECOND_TEST_SEEDS", "SPARSE_WORLD", "TEST_SEEDS", "hard_pairs"]
+__all__ = ["CALIBRATION_SEEDS", "GAPS", "HardPair", "SECOND_TEST_SEEDS", "SPARSE_WORLD", "TEST_SEEDS", "THIRD_TEST_SEEDS",
+           "hard_pairs"]
 
 #: (normal drives, drives of the sparse city) of the calibration: they chose the threshold
 CALIBRATION_SEEDS: tuple[tuple[int, ...], tuple[int, ...]] = ((6000, 6001, 6002), (6003,))
@@ -40,6 +42,9 @@ TEST_SEEDS: tuple[tuple[int, ...], tuple[int, ...]] = ((6100, 6101, 6102), (6103
 #: a second held-out set, drawn after the confidence's rival factor and threshold were chosen
 #: (the first held-out set's numbers were printed beside the calibration's while they were)
 SECOND_TEST_SEEDS: tuple[tuple[int, ...], tuple[int, ...]] = ((6300, 6301, 6302), (6303,))
+#: a third held-out set, drawn after the refinement's fallback and the far search's retry by the
+#: confidence were chosen (on the calibration drives; the second set's failures had prompted them)
+THIRD_TEST_SEEDS: tuple[tuple[int, ...], tuple[int, ...]] = ((6400, 6401, 6402), (6403,))
 #: frame gaps of the ``gap-K`` pairs
 GAPS: tuple[int, ...] = (10, 20, 40, 60, 80)
 #: the anchor frames of every drive's gaps

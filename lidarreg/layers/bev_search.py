@@ -178,6 +178,10 @@ class BEVPoseSearch(nn.Module):
         far_extent: half side of the far search's coarse maps (m).
         retry_below: the far search runs for the pairs whose first search's overlap, divided
             by the smaller map's structure cells, is below this.
+        retry_confidence: with a ``judge``, the far search also runs for the pairs whose first
+            search's pose the judge scores below this (0: by the overlap alone). A street seen
+            turned by 180 degrees can lay much of its structure onto itself; the judge sees
+            the rival placement and scores it low.
         far_candidates: the far search refines the peaks of this many of the best coarse yaws
             (a street seen from far looks alike turned by 90 or 180 degrees on coarse maps).
         judge: how the far search chooses among its candidates and the first search's result:
@@ -198,11 +202,17 @@ class BEVPoseSearch(nn.Module):
     def __init__(self, cell: float = 1.0, extent: float = 40.0, max_shift: float = 16.0,
                  yaw_range_deg: float = 180.0, yaw_step_deg: float = 1.5, min_height: float = 0.3,
                  tilt: str = "ground", far_shift: float = 0.0, far_cell: float = 2.0, far_extent: float = 60.0,
-                 retry_below: float = 0.5, far_candidates: int = 6, judge: nn.Module | None = None) -> None:
+                 retry_below: float = 0.5, far_candidates: int = 6, judge: nn.Module | None = None,
+                 retry_confidence: float = 0.0) -> None:
         super().__init__()
         if judge is not None and not callable(judge):
             raise TypeError(f"BEVPoseSearch: judge must be None or a module scoring poses, got {type(judge).__name__}")
         self.judge = judge
+        if not 0.0 <= retry_confidence <= 1.0:
+            raise ValueError(f"BEVPoseSearch: retry_confidence must be in [0, 1], got {retry_confidence}")
+        if retry_confidence > 0 and judge is None:
+            raise ValueError("BEVPoseSearch: retry_confidence needs a judge to score the first search's poses")
+        self.retry_confidence = float(retry_confidence)
         if tilt not in ("ground", "given"):
             raise ValueError(f"BEVPoseSearch: tilt must be 'ground' or 'given', got {tilt!r}")
         self.tilt = tilt
@@ -333,7 +343,14 @@ class BEVPoseSearch(nn.Module):
                                 shift_cells=self.shift_cells, circular=self.full_circle)
         psi, shift, best = found.psi, found.shift, found.best
         if self.far_shift_cells:
-            unsure = (found.normalised < self.retry_below).nonzero().squeeze(1)
+            unsure = found.normalised < self.retry_below
+            if self.retry_confidence > 0 and not bool(unsure.all()):
+                sure = (~unsure).nonzero().squeeze(1)
+                score = self.judge(src_xyz[sure].float(), src_mask[sure], tgt_xyz[sure].float(), tgt_mask[sure],
+                                   _transform(*_levelled_pose(psi[sure], shift[sure], src_level[sure], tgt_level[sure],
+                                                              height[sure]))[:, None])[:, 0]
+                unsure[sure] = score < self.retry_confidence
+            unsure = unsure.nonzero().squeeze(1)
             if unsure.numel():
                 far = self._far(smap[unsure], tmap[unsure], yaw[unsure])  # (U, K)
                 # the candidates: the first search's placement, then the far search's
@@ -343,10 +360,8 @@ class BEVPoseSearch(nn.Module):
                 else:
                     U, K1 = cand.psi.shape
                     rep = lambda x: x[unsure].repeat_interleave(K1, 0)  # noqa: E731
-                    rot, t = _levelled_pose(cand.psi.reshape(-1), cand.shift.reshape(-1, 2), rep(src_level),
-                                            rep(tgt_level), rep(height))
-                    T = torch.cat([torch.cat([rot, t[..., None]], 2),
-                                   torch.tensor([0.0, 0.0, 0.0, 1.0], device=rot.device).expand(U * K1, 1, 4)], 1)
+                    T = _transform(*_levelled_pose(cand.psi.reshape(-1), cand.shift.reshape(-1, 2), rep(src_level),
+                                                   rep(tgt_level), rep(height)))
                     pick = self.judge(src_xyz[unsure].float(), src_mask[unsure], tgt_xyz[unsure].float(),
                                       tgt_mask[unsure], T.view(U, K1, 4, 4)).argmax(1)
                 u = torch.arange(unsure.numel(), device=pick.device)
@@ -394,6 +409,13 @@ def _levelled_pose(psi: Tensor, shift: Tensor, src_level: Tensor, tgt_level: Ten
     t = torch.cat([shift, height[:, None]], -1)
     rot = tgt_level.transpose(1, 2) @ _rot_z(psi) @ src_level
     return rot, (tgt_level.transpose(1, 2) @ t[..., None])[..., 0]
+
+
+def _transform(rot: Tensor, t: Tensor) -> Tensor:
+    """(B, 4, 4) rigid transforms of (B, 3, 3) rotations and (B, 3) translations."""
+    T = torch.zeros(rot.shape[0], 4, 4, dtype=rot.dtype, device=rot.device)
+    T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = rot, t, 1.0
+    return T
 
 
 def _rot_z(yaw: Tensor) -> Tensor:
