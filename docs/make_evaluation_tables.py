@@ -74,10 +74,11 @@ def hard(cache: Path) -> None:
     kinds: dict[str, dict] = {}
     sets = (("calibration (6000-6003)", CALIBRATION_SEEDS), ("held out (6100-6103)", TEST_SEEDS),
             ("second held out (6300-6303)", SECOND_TEST_SEEDS), ("third held out (6400-6403)", THIRD_TEST_SEEDS))
+    methods = [(label, get_method(spec)) for label, spec in METHODS]  # the weights read once
     for set_name, seeds in sets:
         pairs = hard_pairs(seeds, cache_dir=cache / "hard")
-        for label, spec in METHODS:
-            ok, conf, acc = _scored(get_method(spec), pairs)
+        for label, method in methods:
+            ok, conf, acc = _scored(method, pairs)
             c = summarize_confidence(conf, acc, ok)
             print(f"| {set_name} | {label} | {len(pairs)} | {_pct(ok.mean())} | {c.auroc:.3f} | "
                   f"{_pct(c.accepted_successes)} ({c.successes}) | {_pct(c.accepted_failures)} ({c.failures}) |")
@@ -106,6 +107,7 @@ def far(cache: Path) -> None:
 
     print("| pairs | method | RR | mean RTE / RRE (successes) | accepted (successes, failures) |")
     print("|---|---|---|---|---|")
+    methods = [(label, get_method(spec)) for label, spec in METHODS]  # the weights read once
     for seed in FAR_SEEDS:
         path = _drive(cache, seed, 200)
         ds = KITTIOdometry(path)
@@ -113,8 +115,7 @@ def far(cache: Path) -> None:
         cand = [(i, j) for i in range(0, len(ds), 7) for j in range(i + 1, len(ds))
                 if 20.0 <= np.linalg.norm(P[j, :3, 3] - P[i, :3, 3]) <= 40.0]
         chosen = cand[:: max(1, len(cand) // 15)][:15]
-        for label, spec in METHODS:
-            method = get_method(spec)
+        for label, method in methods:
             rows = []
             for i, j in chosen:
                 for s, t in ((i, j), (j, i)):
@@ -128,8 +129,8 @@ def far(cache: Path) -> None:
                   f"{acc[~ok].sum()}/{(~ok).sum()} |")
         data = open_kitti(path)
         for protocol in ("min-distance:10", "min-distance:20"):
-            for label, spec in METHODS:
-                r = evaluate(data, protocol, get_method(spec))
+            for label, method in methods:
+                r = evaluate(data, protocol, method)
                 s, c = r.summary, r.confidence
                 print(f"| seed {seed}: eval {protocol} ({s.pairs}) | {label} | {_pct(s.rr)} | "
                       f"{s.rte_mean_success:.3f} m / {s.rre_mean_success:.3f} deg | "

@@ -102,8 +102,8 @@ def hard_pairs(seeds: tuple[Sequence[int], Sequence[int]] = CALIBRATION_SEEDS, *
     """The pairs of the set (see the module docstring).
 
     Args:
-        seeds: ``(normal drives, sparse drives)``; :data:`CALIBRATION_SEEDS`, :data:`TEST_SEEDS` or
-            :data:`SECOND_TEST_SEEDS`.
+        seeds: ``(normal drives, sparse drives)``; :data:`CALIBRATION_SEEDS`, :data:`TEST_SEEDS`,
+            :data:`SECOND_TEST_SEEDS` or :data:`THIRD_TEST_SEEDS`.
         sensor: a simulator preset.
         gaps: the frame gaps.
         cache_dir: folder of the scan cache (None: simulate every time).

@@ -343,13 +343,20 @@ class BEVPoseSearch(nn.Module):
                                 shift_cells=self.shift_cells, circular=self.full_circle)
         psi, shift, best = found.psi, found.shift, found.best
         if self.far_shift_cells:
+
+            def judged(idx: Tensor, psi: Tensor, shift: Tensor) -> Tensor:
+                """The judge's scores of (n, K) placements of the pairs ``idx`` (n,) -> (n, K)."""
+                n, K = psi.shape
+                rep = lambda x: x[idx].repeat_interleave(K, 0)  # noqa: E731
+                T = _transform(*_levelled_pose(psi.reshape(-1), shift.reshape(-1, 2), rep(src_level), rep(tgt_level),
+                                               rep(height)))
+                return self.judge(src_xyz[idx].float(), src_mask[idx], tgt_xyz[idx].float(), tgt_mask[idx],
+                                  T.view(n, K, 4, 4))
+
             unsure = found.normalised < self.retry_below
             if self.retry_confidence > 0 and not bool(unsure.all()):
                 sure = (~unsure).nonzero().squeeze(1)
-                score = self.judge(src_xyz[sure].float(), src_mask[sure], tgt_xyz[sure].float(), tgt_mask[sure],
-                                   _transform(*_levelled_pose(psi[sure], shift[sure], src_level[sure], tgt_level[sure],
-                                                              height[sure]))[:, None])[:, 0]
-                unsure[sure] = score < self.retry_confidence
+                unsure[sure] = judged(sure, psi[sure, None], shift[sure, None])[:, 0] < self.retry_confidence
             unsure = unsure.nonzero().squeeze(1)
             if unsure.numel():
                 far = self._far(smap[unsure], tmap[unsure], yaw[unsure])  # (U, K)
@@ -358,12 +365,7 @@ class BEVPoseSearch(nn.Module):
                 if self.judge is None:  # the most structure laid onto itself (the first search on a tie)
                     pick = cand.normalised.argmax(1)
                 else:
-                    U, K1 = cand.psi.shape
-                    rep = lambda x: x[unsure].repeat_interleave(K1, 0)  # noqa: E731
-                    T = _transform(*_levelled_pose(cand.psi.reshape(-1), cand.shift.reshape(-1, 2), rep(src_level),
-                                                   rep(tgt_level), rep(height)))
-                    pick = self.judge(src_xyz[unsure].float(), src_mask[unsure], tgt_xyz[unsure].float(),
-                                      tgt_mask[unsure], T.view(U, K1, 4, 4)).argmax(1)
+                    pick = judged(unsure, cand.psi, cand.shift).argmax(1)
                 u = torch.arange(unsure.numel(), device=pick.device)
                 psi, shift, best = psi.clone(), shift.clone(), best.clone()
                 psi[unsure], shift[unsure], best[unsure] = cand.psi[u, pick], cand.shift[u, pick], cand.best[u, pick]
