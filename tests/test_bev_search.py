@@ -275,6 +275,21 @@ def test_the_far_search_finds_what_the_first_cannot(t):
         BEVPoseSearch(far_shift=-1.0)
 
 
+@pytest.mark.parametrize("t", [(28.0, 6.0), (-22.0, -25.0)])
+def test_the_far_search_on_the_maps_themselves(t):
+    # far_cell = cell: no pooling; every yaw and every shift within far_shift on the 1 m maps
+    src, tgt, T = _pair(7, 12.0, t)
+    fine = BEVPoseSearch(far_shift=40.0, far_cell=1.0)
+    assert fine.far_pool == 1 and fine.far_shift_cells == 40 and "far_cell=1.0" in repr(fine)
+    q, tt, _ = _run(fine, src, tgt)
+    assert (tt[0, :2] - T[:2, 3]).norm() < 0.5
+    assert rre_deg(quat_to_matrix(q), T[None, :3, :3]) < 1.0
+    # a far cell is a whole number of cells: 0.4 m is the 1 m maps, 2.6 m three cells (reaching 40 m or more)
+    assert BEVPoseSearch(far_shift=40.0, far_cell=0.4).far_shift_cells == 40
+    odd = BEVPoseSearch(far_shift=40.0, far_cell=2.6)
+    assert odd.far_pool == 3 and odd.far_cell == 3.0 and odd.far_shift_cells * odd.far_cell >= 40.0
+
+
 class _Judge(torch.nn.Module):
     """Scores poses by a given function of them and records what it was asked."""
 

@@ -174,7 +174,8 @@ class BEVPoseSearch(nn.Module):
             first search is unsure (0: none): every yaw of the circle on coarse maps
             (``far_cell``, ``far_extent``), then the fine maps around the coarse peak; it
             replaces the first result where it lays more of the structure onto itself.
-        far_cell: cell of the far search's coarse maps (m).
+        far_cell: cell of the far search's coarse maps (m), a whole number of ``cell`` (rounded, at
+            least one); ``cell``: the maps themselves, correlated over every yaw and every far shift.
         far_extent: half side of the far search's coarse maps (m).
         retry_below: the far search runs for the pairs whose first search's overlap, divided
             by the smaller map's structure cells, is below this.
@@ -226,8 +227,10 @@ class BEVPoseSearch(nn.Module):
         self.cell, self.extent, self.min_height = float(cell), float(extent), float(min_height)
         self.shift_cells = int(math.ceil(max_shift / cell))
         self.full_circle = yaw_range_deg >= 180.0
-        self.far_cell, self.retry_below, self.far_candidates = float(far_cell), float(retry_below), int(far_candidates)
-        self.far_shift_cells = int(math.ceil(far_shift / far_cell)) if far_shift > max_shift else 0
+        self.far_pool = max(int(round(far_cell / cell)), 1)  # fine cells per coarse cell
+        self.far_cell = self.far_pool * self.cell
+        self.retry_below, self.far_candidates = float(retry_below), int(far_candidates)
+        self.far_shift_cells = int(math.ceil(far_shift / self.far_cell)) if far_shift > max_shift else 0
         # the far maps reach ``far_extent``: that many whole cells around the first search's maps
         self.far_margin = max(int(math.ceil((far_extent - extent) / cell)), 0) if self.far_shift_cells else 0
         self.far_extent = self.extent + self.far_margin * self.cell
@@ -299,9 +302,9 @@ class BEVPoseSearch(nn.Module):
         """The far search on (B, G, G) fine maps over ``[-far_extent, far_extent)``: the whole
         circle on the coarse maps (``far_cell``, max-pooled), then the fine maps around each of
         the best coarse yaws' peaks: the fine placement of each, (B, K) fields."""
-        f = max(int(round(self.far_cell / self.cell)), 1)
-        coarse_s = torch.nn.functional.max_pool2d(smap[:, None], f)[:, 0]
-        coarse_t = torch.nn.functional.max_pool2d(tmap[:, None], f)[:, 0]
+        f = self.far_pool
+        coarse_s = torch.nn.functional.max_pool2d(smap[:, None], f)[:, 0] if f > 1 else smap
+        coarse_t = torch.nn.functional.max_pool2d(tmap[:, None], f)[:, 0] if f > 1 else tmap
         K = self.far_candidates
         coarse = self._correlate(coarse_s, coarse_t, yaw, self.far_yaw_offsets, cell=self.cell * f,
                                  shift_cells=self.far_shift_cells, circular=True, top=K)  # (B, K)
