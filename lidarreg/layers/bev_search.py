@@ -303,8 +303,8 @@ class BEVPoseSearch(nn.Module):
         circle on the coarse maps (``far_cell``, max-pooled), then the fine maps around each of
         the best coarse yaws' peaks: the fine placement of each, (B, K) fields."""
         f = self.far_pool
-        coarse_s = torch.nn.functional.max_pool2d(smap[:, None], f)[:, 0] if f > 1 else smap
-        coarse_t = torch.nn.functional.max_pool2d(tmap[:, None], f)[:, 0] if f > 1 else tmap
+        coarse_s = torch.nn.functional.max_pool2d(smap[:, None], f)[:, 0]
+        coarse_t = torch.nn.functional.max_pool2d(tmap[:, None], f)[:, 0]
         K = self.far_candidates
         coarse = self._correlate(coarse_s, coarse_t, yaw, self.far_yaw_offsets, cell=self.cell * f,
                                  shift_cells=self.far_shift_cells, circular=True, top=K)  # (B, K)
