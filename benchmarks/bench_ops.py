@@ -12,7 +12,8 @@ the reference and the peak memory of one call:
 Also: ``range_scatter`` (the projection's scatter), ``shift_overlap`` (the BEV search's
 correlation: scan 0's structure map rotated by 240 yaws against scan 5's, shifts of up to 16
 cells), ``slot_max`` (the finest set upconv's pooling, forward and backward, against
-``torch.max``) and ``gather_points`` against a plain copy of the same number of bytes (the bound any
+``torch.max``), ``cell_height_span`` (a structure map of scans 0 and 5), ``window_moments`` (the refiner's plane fits of scan 0's level-0 and level-1
+points to its dense image) and ``gather_points`` against a plain copy of the same number of bytes (the bound any
 gather kernel could reach).
 
 The process lets malloc keep freed memory (:func:`lidarreg.runtime.keep_freed_memory`), as
@@ -166,6 +167,43 @@ def main() -> int:
                             speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
     results[-1]["identical"] = all(torch.equal(o, outs["reference"]) for o in outs.values())
 
+    # cell_height_span: the structure maps of a pair (the search's and the confidence's)
+    scans = [torch.from_numpy(kitti_scan(f)[:, :3]) for f in (0, 5)]
+    n = min(s.shape[0] for s in scans)
+    pair = torch.stack([s[:n] for s in scans]).to(device)
+    pmask = torch.ones(pair.shape[:2], dtype=torch.bool, device=device)
+    base, outs = None, {}
+    for be in [b for b in backends if b in ("reference", "cpu")]:
+        fn = lambda be=be: lidarreg_ops.cell_height_span(pair, pmask, 1.0, 40.0, backend=be)  # noqa: E731
+        ms = median_ms(fn, device, repeat=args.repeat)
+        base = ms if be == "reference" else base
+        outs[be] = fn()
+        results.append(dict(op="cell_height_span", case=f"2 x {n} points -> 80x80 cells", backend=be, ms=ms,
+                            speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
+    results[-1]["identical"] = all(torch.equal(o, outs["reference"]) for o in outs.values())
+
+    # window_moments: the plane fits of block_planes at levels 0 and 1 of a 64 x 1792 scan
+    img = lidarreg.RangeProjection("hdl64")([torch.from_numpy(kitti_scan(0)[:, :3])])
+    for sh, sw, radius in ((4, 8, 0.5), (8, 16, 1.0)):
+        centres = img.xyz[:, ::sh, ::sw].contiguous().to(device)
+        kh, kw = 2 * sh, 2 * sw
+        dh, dw = max(1, kh // 16), max(1, kw // 32)
+        wargs = dict(block=(sh, sw), window=(-(-kh // dh), -(-kw // dw)), dilation=(dh, dw),
+                     offset=((kh - sh) // 2, (kw - sw) // 2))
+        xyz, msk = img.xyz.to(device), img.mask.to(device)
+        base, outs = None, {}
+        for be in [b for b in backends if b in ("reference", "cpu")]:
+            fn = lambda be=be: lidarreg_ops.window_moments(xyz, msk, centres, radius, backend=be, **wargs)  # noqa: E731
+            ms = median_ms(fn, device, repeat=args.repeat)
+            base = ms if be == "reference" else base
+            outs[be] = fn()
+            results.append(dict(op="window_moments", case=f"{centres.shape[1]}x{centres.shape[2]} centres, "
+                                f"{wargs['window'][0]}x{wargs['window'][1]} windows", backend=be, ms=ms,
+                                speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
+        results[-1]["identical"] = all(torch.equal(o[0], outs["reference"][0]) and torch.equal(o[3], outs["reference"][3])
+                                       and torch.allclose(o[2], outs["reference"][2], rtol=0, atol=1e-9)
+                                       for o in outs.values())
+
     # gather_points vs a copy of the same bytes: the bound for any gather kernel
     feats = torch.randn(1, 3584, 64, device=device)
     idx = torch.randint(-1, 3584, (1, 3584, 32), device=device)
@@ -185,7 +223,8 @@ def main() -> int:
                           ("speedup", "x reference", ".1f"), ("peak_mib", "peak MiB", ".1f")])
     for r in results:
         if "identical" in r:
-            print(f"{r['case']}: kernels identical to the reference: {r['identical']}")
+            print(f"{r['case']}: kernels identical to the reference: {r['identical']}"
+                  + (" (counts and rows; the moments to 1e-9)" if r["op"] == "window_moments" else ""))
     print("gather_points 'x reference' = time of a plain copy of the output / gather time (1.0 = copy speed)")
     return 0
 

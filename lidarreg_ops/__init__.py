@@ -11,6 +11,8 @@ implementations:
 | ``neighbour_mlp_max`` | ``reference.neighbour_mlp_max`` | C++/OpenMP kernel (forward and backward) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``shift_overlap`` | ``reference.shift_overlap`` | C++/OpenMP kernel (sparse kernels) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``slot_max`` | ``reference.slot_max`` | C++/OpenMP kernel (forward and backward) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
+| ``cell_height_span`` | ``reference.cell_height_span`` | C++/OpenMP kernel | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
+| ``window_moments`` | ``reference.window_moments`` | C++/OpenMP kernel | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``gather_points`` | none (the op is plain PyTorch) | none | none | none |
 
 The references (:mod:`lidarreg_ops.reference`) are plain PyTorch on any device: the
@@ -22,12 +24,14 @@ can run, else the reference.
 
 from ._backend import BACKENDS, BackendUnavailableError
 from ._build import LidarregOpsBuildWarning, build, cache_dir, ensure_loaded, extension_status
+from .cell_height_span import cell_height_span
 from .gather import gather_points
 from .knn import knn_points, radius_search
 from .neighbour_mlp_max import neighbour_mlp_max
 from .range_scatter import range_scatter
 from .shift_overlap import shift_overlap
 from .slot_max import slot_max
+from .window_moments import window_moments
 from .window_select_k import window_select_k
 
 __all__ = [
@@ -36,6 +40,7 @@ __all__ = [
     "LidarregOpsBuildWarning",
     "build",
     "cache_dir",
+    "cell_height_span",
     "ensure_loaded",
     "extension_status",
     "gather_points",
@@ -45,5 +50,6 @@ __all__ = [
     "range_scatter",
     "shift_overlap",
     "slot_max",
+    "window_moments",
     "window_select_k",
 ]

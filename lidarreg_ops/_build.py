@@ -56,6 +56,8 @@ _EXTENSIONS: dict[str, dict] = {
             "neighbour_mlp_max/neighbour_mlp_max_cpu.cpp",
             "shift_overlap/shift_overlap_cpu.cpp",
             "slot_max/slot_max_cpu.cpp",
+            "window_moments/window_moments_cpu.cpp",
+            "cell_height_span/cell_height_span_cpu.cpp",
         ],
         # no FP contraction: the kernels must round exactly like the reference
         "extra_cflags": ["-O3", "-fopenmp", "-ffp-contract=off"],

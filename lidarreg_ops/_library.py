@@ -28,6 +28,11 @@ LIB.define(
 )
 LIB.define("shift_overlap(Tensor image, Tensor kernels, int max_shift) -> Tensor")
 LIB.define("slot_max(Tensor x) -> (Tensor, Tensor)")
+LIB.define("cell_height_span(Tensor xyz, Tensor mask, float cell, float extent, int grid) -> Tensor")
+LIB.define(
+    "window_moments(Tensor image, Tensor mask, Tensor centres, float radius, int sh, int sw, int kr, int kc, "
+    "int dh, int dw, int ph, int pw, bool wrap) -> (Tensor, Tensor, Tensor, Tensor)"
+)
 LIB.define("slot_max_backward(Tensor grad, Tensor index, int k) -> Tensor")
 
 
@@ -75,6 +80,18 @@ def _slot_max_fake(x):
 def _slot_max_backward_fake(grad, index, k):
     n, C = grad.shape
     return grad.new_empty((n, k, C))
+
+
+@torch.library.register_fake("lidarreg::cell_height_span")
+def _cell_height_span_fake(xyz, mask, cell, extent, grid):
+    return xyz.new_empty((xyz.shape[0], grid, grid))
+
+
+@torch.library.register_fake("lidarreg::window_moments")
+def _window_moments_fake(image, mask, centres, radius, sh, sw, kr, kc, dh, dw, ph, pw, wrap):
+    B, h, w = centres.shape[0], centres.shape[1], centres.shape[2]
+    return (centres.new_empty((B, h, w), dtype=torch.int32), centres.new_empty((B, h, w, 3), dtype=torch.float64),
+            centres.new_empty((B, h, w, 6), dtype=torch.float64), centres.new_empty((B, h, w), dtype=torch.int32))
 
 
 def has_kernel(op: str, device_type: str) -> bool:

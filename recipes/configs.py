@@ -141,6 +141,10 @@ class RegFormerConfig:
     refine_planes: str = "neighbours"
     """Procrustes residual: the matches' planes from the target ``neighbours`` at each level, or
     fitted to the dense ``input`` image the target level was sampled from."""
+    refine_source_keep: tuple[int, int, int] = (1, 1, 1)
+    """Levels 0, 1, 2: the refiner's cost volume, set upconvs and head run on one source pixel in
+    this many, on a diagonal lattice (1: all; ``PWCPoseRefiner(source_keep=...)``). A speed
+    setting: the cost of a level is about proportional to its source pixels. Not in the paper."""
     refine_start_noise: tuple[float, float] = (0.0, 0.0)
     """Training only: the refiner starts from the coarse pose moved by a random offset of up to
     this many metres (x, y; a quarter of it in z) and degrees (yaw; a third of it in roll and

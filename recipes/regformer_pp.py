@@ -83,7 +83,7 @@ class RegFormer(RegistrationModel, nn.Module):
             head_mlp=c.head_mlp, detach_pose=c.refine_detach_pose, residual=c.refine_residual,
             match_radius=c.refine_match_radius, match_tangent=c.refine_match_tangent, solver=c.refine_solver,
             robust_scale=c.refine_robust_scale, area_range=c.refine_area_range, planes=c.refine_planes,
-            backend=c.ops_backend,
+            source_keep=c.refine_source_keep, backend=c.ops_backend,
         )
         self.criterion = RegistrationLoss(alpha=c.loss_alpha, k_t_init=c.loss_k_t, k_r_init=c.loss_k_r,
                                           sign_invariant=c.loss_sign_invariant)
@@ -119,8 +119,11 @@ class RegFormer(RegistrationModel, nn.Module):
             raise ValueError(f"source and target images differ: {tuple(src_img.xyz.shape)} vs {tuple(tgt_img.xyz.shape)}")
         points = None
         if self.coarse_search is not None and not isinstance(source, RangeImage) and not isinstance(target, RangeImage):
-            one = lambda c: [c] if isinstance(c, (np.ndarray, Tensor)) and c.ndim == 2 else c  # noqa: E731
-            points = (*pad_clouds(one(source), self.device), *pad_clouds(one(target), self.device))
+            one = lambda c: [c] if isinstance(c, (np.ndarray, Tensor)) and c.ndim == 2 else list(c)  # noqa: E731
+            clouds = one(source)
+            # both scans padded to one size: the search then reads them in one batch
+            xyz, mask = pad_clouds(clouds + one(target), self.device)
+            points = (xyz[:len(clouds)], mask[:len(clouds)], xyz[len(clouds):], mask[len(clouds):])
         return self.network(src_img.xyz, src_img.mask, tgt_img.xyz, tgt_img.mask,
                             src_img.row_elevation, tgt_img.row_elevation, return_attention=return_attention,
                             init_pose=init_pose, search_points=points)
@@ -202,10 +205,11 @@ class RegFormer(RegistrationModel, nn.Module):
             if margin is None or self.config.output_level == 3:
                 confidence = self.confidence(*clouds, transform)
             else:  # keep the coarse pose where the refined one lays clearly less structure onto the target
-                scores = self.confidence(*clouds, torch.stack([transform, transforms[3]], 1))  # (B, 2)
-                back = scores[:, 1] > scores[:, 0] + margin
+                confidence = self.confidence(*clouds, transform)
+                coarse_score = self.confidence(*clouds, transforms[3], above=confidence + margin)
+                back = coarse_score > confidence + margin
                 transform = torch.where(back[:, None, None], transforms[3], transform)
-                confidence = torch.where(back, scores[:, 1], scores[:, 0])
+                confidence = torch.where(back, coarse_score, confidence)
             accepted = self.confidence.accept(confidence)
         return RegistrationOutput(transform=transform, poses=poses, transforms=transforms, attention=attention,
                                   confidence=confidence, accepted=accepted)

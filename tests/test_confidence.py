@@ -149,6 +149,34 @@ def test_candidates_of_a_pair_score_as_pairs_of_their_own():
         pc(s, ones(s), t, ones(t), cands[None, :, :3])
 
 
+def test_above_decides_every_comparison_exactly_and_skips_rivals_below_it():
+    """With ``above``, a pose whose confidence is above its entry gets its confidence; every
+    other result is at most its entry (and at least the confidence: the share bounds it), so
+    ``result > above`` is ``confidence > above`` for every pose. Where the share is below
+    ``above`` no rival search runs."""
+    src, tgt, T = _pair(3, 7.0, (-9.5, 1.2))
+    pc = PoseConfidence()
+    cands = torch.stack([T, _moved(T, 6.0), _moved(T, yaw=90.0), _moved(T, 0.4, -0.3, 0.5), _moved(T, 0.0, -9.0)])
+    ones = lambda x: torch.ones(x.shape[:2], dtype=torch.bool)  # noqa: E731
+    s, t = src[None], tgt[None]
+    exact = pc(s, ones(s), t, ones(t), cands[None])
+    calls = []
+    rivals = pc.rivals
+    pc.rivals = lambda smap, tmap: calls.append(smap.shape[0]) or rivals(smap, tmap)
+    searched = {}
+    for level in (0.0, 0.1, 0.3, 0.6, 0.9, 1.0):
+        above = torch.full_like(exact, level)
+        calls.clear()
+        got = pc(s, ones(s), t, ones(t), cands[None], above=above)
+        searched[level] = sum(calls)
+        assert torch.equal(got > above, exact > above)
+        assert torch.equal(got[exact > above], exact[exact > above])
+        assert bool((got >= exact).all()) and bool((got[exact <= above] <= level).all())
+    assert searched[0.0] == 5 and searched[1.0] == 0  # every pose's share is above 0, none above 1
+    with pytest.raises(ValueError, match="above"):
+        pc(s, ones(s), t, ones(t), cands[None], above=torch.zeros(5))
+
+
 def test_rival_settings_are_checked():
     for bad in (dict(rival_shift=-1.0), dict(rival_yaw_step_deg=0.0), dict(margin=0.0), dict(exclude_shift=-1.0)):
         with pytest.raises(ValueError, match="rival_shift"):
@@ -308,7 +336,8 @@ def test_the_search_reads_every_point_not_only_the_projected_ones():
     with torch.no_grad():
         net([src], [tgt])
     (s_shape, _, t_shape, _, valid), = seen
-    assert s_shape == (1, src.shape[0], 3) and t_shape == (1, tgt.shape[0], 3)
+    n = max(src.shape[0], tgt.shape[0])  # both padded to one size (one batch for the search)
+    assert s_shape == (1, n, 3) and t_shape == (1, n, 3)
     assert valid == src.shape[0] - 1  # every finite point, not the 32 x 512 pixels the projection keeps
     seen.clear()
     with torch.no_grad():  # given range images, the search reads their pixels

@@ -20,7 +20,7 @@ from lidarreg.geometry import quat_normalize, se3_from_qt, se3_inverse, transfor
 from lidarreg.layers.pose import PoseHead
 from lidarreg.layers.cost_volume import AttentiveCostVolume
 from lidarreg.layers.pyramid import PyramidLevel
-from lidarreg.layers.refinement import PWCPoseRefiner, SetUpConv, estimate_row_elevation
+from lidarreg.layers.refinement import PWCPoseRefiner, SetUpConv, estimate_row_elevation, source_lattice
 from lidarreg.sensors import Sensor
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -506,6 +506,53 @@ def test_refiner_ignores_invalid_pixels(nan, residual):
     for lv in src2 + tgt2 + [coarse2]:
         assert torch.isfinite(lv.feat.grad).all()
         assert float(lv.feat.grad[~lv.mask].abs().max()) == 0.0
+
+
+@pytest.mark.parametrize("residual", ["regression", "procrustes"])
+def test_source_keep_runs_the_level_on_its_lattice_alone(residual):
+    """``source_keep=(n, 1, 1)`` is the same refiner given a level-0 source mask with the
+    pixels off the lattice cleared: the same poses, and the dropped pixels' points and
+    features change nothing. A lattice that drops pixels changes the level-0 pose."""
+    src, tgt, coarse, (q, t) = small_pair()
+    q3, t3 = q.expand(2, 4), t.expand(2, 3)
+    full = small_refiner(residual=residual)
+    randomise_heads(full)
+    kept = small_refiner(residual=residual, source_keep=(2, 1, 1))
+    kept.load_state_dict(full.state_dict())
+    assert kept.source_keep == (2, 1, 1) and full.source_keep == (1, 1, 1)
+    lattice = source_lattice(*src[0].mask.shape[1:], 2)
+    masked = [PyramidLevel(src[0].xyz, src[0].feat, src[0].mask & lattice, src[0].row_elevation)] + list(src[1:])
+    with torch.no_grad():
+        want, _ = full(masked, tgt, coarse, q3, t3)
+        got, emb = kept(src, tgt, coarse, q3, t3)
+        dense, _ = full(src, tgt, coarse, q3, t3)
+        g = torch.Generator().manual_seed(3)
+        off = src[0].mask & ~lattice
+        xyz, feat = src[0].xyz.clone(), src[0].feat.clone()
+        xyz[off] = torch.randn(int(off.sum()), 3, generator=g) * 30
+        feat[off] = torch.randn(int(off.sum()), feat.shape[-1], generator=g) * 1e3
+        scrambled = [PyramidLevel(xyz, feat, src[0].mask, src[0].row_elevation)] + list(src[1:])
+        again, _ = kept(scrambled, tgt, coarse, q3, t3)
+    for (qa, ta), (qb, tb), (qc, tc) in zip(want, got, again):
+        assert torch.equal(qa, qb) and torch.equal(ta, tb)
+        torch.testing.assert_close(qc, qb, rtol=1e-6, atol=1e-7)
+        torch.testing.assert_close(tc, tb, rtol=1e-6, atol=1e-7)
+    assert float(emb[0][off].abs().max()) == 0.0
+    assert float((dense[0][1] - got[0][1]).abs().max()) > 1e-5  # the lattice is not a no-op
+    for lv in (1, 2):  # the coarser levels are the dense refiner's
+        assert torch.equal(dense[lv][1], got[lv][1])
+
+
+def test_source_lattice_keeps_one_pixel_in_n_of_every_row_and_column():
+    for n in (1, 2, 4):
+        keep = source_lattice(16, 224, n)
+        assert keep.dtype == torch.bool and keep.shape == (16, 224)
+        assert bool((keep.sum(1) == 224 // n).all())
+        if n <= 16:
+            assert bool((keep.sum(0) >= 16 // n).all())
+        assert bool(keep[0, 0]) and bool(keep[1, n - 1]) and (n == 1 or not bool(keep[0, 1]))
+    with pytest.raises(ValueError, match="source_keep"):
+        small_refiner(source_keep=(0, 1, 1))
 
 
 # ------------------------------------------------------------ the Procrustes residual

@@ -38,7 +38,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from lidarreg_ops import shift_overlap
+from lidarreg_ops import cell_height_span, shift_overlap
 
 from ..geometry import matrix_to_quat, quat_mul, quat_to_matrix
 from .checks import check_cloud_pair, check_mask, check_tensor
@@ -96,21 +96,7 @@ def bev_structure_map(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, extent: f
     check_mask(mask, "mask", xyz.shape[:2], dims="(B, N)")
     if cell <= 0 or extent <= 0:
         raise ValueError(f"cell and extent must be positive, got cell={cell}, extent={extent}")
-    B = xyz.shape[0]
-    G = int(round(2 * extent / cell))
-    p = xyz.detach().float()
-    N = p.shape[1]
-    v = (p[..., :2] + extent) / cell  # the cell is floor(v): inside the grid exactly when 0 <= v < G (not NaN)
-    inside = (v >= 0) & (v < G)
-    ok = mask & inside[..., 0] & inside[..., 1] & torch.isfinite(p[..., 2])
-    sel = ok.reshape(-1).nonzero().squeeze(1)
-    ij = torch.floor(v.reshape(-1, 2).index_select(0, sel)).long()
-    lin = torch.div(sel, N, rounding_mode="floor") * (G * G) + ij[:, 0] * G + ij[:, 1]
-    z = p[..., 2].reshape(-1).index_select(0, sel)
-    hi = torch.full((B * G * G,), -math.inf, device=p.device).scatter_reduce(0, lin, z, "amax")
-    lo = torch.full((B * G * G,), math.inf, device=p.device).scatter_reduce(0, lin, z, "amin")
-    return ((hi - lo) > min_height).float().view(B, G, G)
-
+    return (cell_height_span(xyz.detach().float(), mask, cell, extent) > min_height).float()
 
 
 def rotate_structure_map(smap: Tensor, psi: Tensor, centre: Tensor | None = None) -> Tensor:

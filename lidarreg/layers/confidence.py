@@ -116,8 +116,15 @@ class PoseConfidence(nn.Module):
 
     @torch.no_grad()
     def forward(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
-                transform: Tensor) -> Tensor:
-        """See the class docstring."""
+                transform: Tensor, *, above: Tensor | None = None) -> Tensor:
+        """See the class docstring.
+
+        ``above``: optional scores of the shape of the result. A pose whose share (an upper
+        bound of its confidence) is at most its entry skips the rival search and returns its
+        share: then the result is at most ``above`` wherever the confidence is, so every
+        ``result > above`` is decided exactly, and the result is the confidence wherever it
+        is above. For a caller that only compares (the refiner's fallback).
+        """
         check_cloud_pair(src_xyz, src_mask, tgt_xyz, tgt_mask)
         B = src_xyz.shape[0]
         if transform.shape[-2:] != (4, 4) or transform.ndim not in (3, 4) or transform.shape[0] != B \
@@ -142,7 +149,18 @@ class PoseConfidence(nn.Module):
         smaller = torch.minimum(smap.flatten(1).sum(1), tmap.flatten(1).sum(1))
         conf = (overlap / (smaller + self.prior).clamp_min(1e-6)).clamp(0.0, 1.0)
         if self.rival_cells:
-            conf = conf * (overlap / (self.margin * self.rivals(smap, near).clamp_min(1.0))).clamp(max=1.0)
+            rivals = torch.zeros_like(overlap)
+            need = torch.ones_like(finite)
+            if above is not None:
+                if tuple(above.shape) != ((B, K) if transform.ndim == 4 else (B,)):
+                    raise ValueError(f"above must have the shape of the result, {(B, K) if transform.ndim == 4 else (B,)}, "
+                                     f"got {tuple(above.shape)}")
+                need = conf > above.detach().float().reshape(-1).to(conf.device)
+            idx = need.nonzero().squeeze(1)
+            if idx.numel():
+                rivals[idx] = self.rivals(smap[idx], near[idx])
+            distinct = (overlap / (self.margin * rivals.clamp_min(1.0))).clamp(max=1.0)
+            conf = torch.where(need, conf * distinct, conf)
         conf = torch.where(finite, conf, torch.zeros_like(conf))
         return conf.view(B, K) if transform.ndim == 4 else conf
 

@@ -48,6 +48,7 @@ __all__ = [
     "RefinerOutput",
     "SetUpConv",
     "estimate_row_elevation",
+    "source_lattice",
 ]
 
 def estimate_row_elevation(xyz: Tensor, mask: Tensor) -> Tensor:
@@ -262,6 +263,14 @@ class SetUpConv(nn.Module):
 
 
 # -------------------------------------------------------------------------------- refiner
+def source_lattice(h: int, w: int, n: int, device=None) -> Tensor:
+    """(h, w) bool: the pixels ``(row + col) % n == 0``, one in ``n`` on a diagonal lattice
+    (every row and every column keeps ``1 / n`` of its pixels when ``n`` divides the width)."""
+    r = torch.arange(h, device=device)[:, None]
+    c = torch.arange(w, device=device)[None]
+    return (r + c) % int(n) == 0
+
+
 def _per_level(value, name: str, parse, *, pair: bool = False) -> tuple:
     """A value for each refined level (0, 1, 2): one value, or a sequence of three.
 
@@ -339,6 +348,12 @@ class PWCPoseRefiner(nn.Module):
             one-ring plane tilts the consecutive-scan poses; one at levels 1 and 2, whose wider
             radius spans several rings anyway and whose one-ring planes keep a narrow scan's
             steps constrained (docs/refinement.md).
+        source_keep: the level's cost volume, set upconvs and pose head run on one source pixel
+            in ``source_keep`` (per level; 1: every pixel): the pixels ``(row + col) %
+            source_keep == 0``, a diagonal lattice that keeps pixels in every row and column
+            (:func:`source_lattice`); the others count as invalid at that level and at the
+            next finer level's set upconv. The cost of a level is about proportional to its
+            source pixels; the target keeps all its pixels (docs/refinement.md, "Speed").
         wrap: wrap windows around the azimuth seam.
         backend: backend of :func:`lidarreg_ops.window_select_k`.
 
@@ -390,6 +405,7 @@ class PWCPoseRefiner(nn.Module):
         planes: str = "neighbours",
         plane_radius=(0.5, 1.0, 2.0),
         plane_min_rows=(2, 1, 1),
+        source_keep=1,
         wrap: bool = True,
         backend: str | None = None,
     ) -> None:
@@ -411,6 +427,7 @@ class PWCPoseRefiner(nn.Module):
         self.area_range = _per_level(area_range, "area_range", check_distance)
         self.plane_radius = _per_level(plane_radius, "plane_radius", check_distance)
         self.plane_min_rows = _per_level(plane_min_rows, "plane_min_rows", check_positive_int)
+        self.source_keep = _per_level(source_keep, "source_keep", check_positive_int)
         self.wrap = bool(wrap)
         self.match_radius = _per_level(match_radius, "match_radius", check_distance)
         self.match_tangent = _per_level(match_tangent, "match_tangent", lambda v, n: float(v))
@@ -569,6 +586,9 @@ class PWCPoseRefiner(nn.Module):
                 poses[lv], embeddings[lv] = (q, t), None
                 continue
             src, tgt = source[lv], target[lv]
+            if self.source_keep[lv] > 1:  # one source pixel in source_keep takes part
+                keep = source_lattice(*src.mask.shape[1:], self.source_keep[lv], src.mask.device)
+                src = PyramidLevel(xyz=src.xyz, feat=src.feat, mask=src.mask & keep, row_elevation=src.row_elevation)
             if self.detach_pose:
                 q, t = q.detach(), t.detach()
             # 1-2. warp the source points and re-project them into the target image

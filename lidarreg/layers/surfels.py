@@ -17,8 +17,9 @@ gradient.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
+
+from lidarreg_ops import window_moments
 
 from .checks import check_tensor
 
@@ -121,29 +122,13 @@ def block_planes(image_xyz: Tensor, image_mask: Tensor, level_xyz: Tensor, level
     dh = max(1, kh // _WINDOW_ROWS)
     dw = max(1, kw // _WINDOW_COLS)
     with torch.no_grad():
-        zero = torch.zeros((), dtype=image_xyz.dtype, device=image_xyz.device)
-        x = torch.where(image_mask[..., None], image_xyz, zero).float()
-        x = torch.cat([x.permute(0, 3, 1, 2), image_mask[:, None].float()], 1)  # (B, 4, H, W)
-        x = F.pad(x, (0, w * sw - W, 0, h * sh - H))  # whole blocks
-        if pw:
-            x = torch.cat([x[..., -pw:], x, x[..., :pw]], -1) if wrap else F.pad(x, (pw, pw))
-        x = F.pad(x, (0, 0, ph, ph))
-        kr, kc = -(-kh // dh), -(-kw // dw)  # rows and columns of a window that take part
-        cols = F.unfold(x, (kr, kc), dilation=(dh, dw), stride=(sh, sw))
-        cols = cols.reshape(B, 4, -1, h * w)  # (B, 4, K, L): every dh-th row, dw-th column of a window
-        centre = level_xyz.detach().float().reshape(B, h * w, 3).transpose(1, 2).unsqueeze(2)  # (B, 3, 1, L)
-        d = cols[:, :3] - centre  # (B, 3, K, L): offsets from the level point
-        wgt = ((cols[:, 3] > 0.5) & ((d * d).sum(1) <= float(radius) ** 2)).float()  # (B, K, L)
-        cnt = wgt.sum(1)  # (B, L)
-        inv = 1.0 / cnt.clamp_min(1)
-        m1 = (d * wgt.unsqueeze(1)).sum(2) * inv.unsqueeze(1)  # (B, 3, L) mean offset
-        wd = d * wgt.unsqueeze(1)
-        cov = torch.stack([(wd[:, i] * d[:, j]).sum(1) * inv - m1[:, i] * m1[:, j]
-                           for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))], -1)  # (B, L, 6)
-        evals, normal = _smallest_eigenvector(cov.double())
+        cnt, _, cov, rows = window_moments(image_xyz.detach().float(), image_mask, level_xyz.detach().float(),
+                                           float(radius), block=(sh, sw), window=(-(-kh // dh), -(-kw // dw)),
+                                           dilation=(dh, dw), offset=(ph, pw), wrap=wrap)
+        cnt, rows = cnt.reshape(B, h * w), rows.reshape(B, h * w)
+        evals, normal = _smallest_eigenvector(cov.reshape(B, h * w, 6))
         ok = (cnt >= min_points) & level_mask.reshape(B, h * w) & (evals[..., 2] > 0)
         if min_rows > 1:
-            rows = (wgt.reshape(B, kr, kc, h * w).sum(2) > 0).sum(1)  # (B, L) rows holding a point
             ok = ok & (rows >= min_rows)
         normal = torch.where(ok.unsqueeze(-1), normal, torch.zeros_like(normal))
         planarity = (1 - evals[..., 0] / evals[..., 1].clamp_min(1e-12)).clamp(0, 1)
