@@ -39,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import lidarreg  # noqa: E402
 import lidarreg_ops  # noqa: E402
+from lidarreg.layers.surfels import block_windows  # noqa: E402
 from lidarreg.runtime import keep_freed_memory  # noqa: E402
 from lidarreg_ops import _build  # noqa: E402
 
@@ -186,10 +187,7 @@ def main() -> int:
     img = lidarreg.RangeProjection("hdl64")([torch.from_numpy(kitti_scan(0)[:, :3])])
     for sh, sw, radius in ((4, 8, 0.5), (8, 16, 1.0)):
         centres = img.xyz[:, ::sh, ::sw].contiguous().to(device)
-        kh, kw = 2 * sh, 2 * sw
-        dh, dw = max(1, kh // 16), max(1, kw // 32)
-        wargs = dict(block=(sh, sw), window=(-(-kh // dh), -(-kw // dw)), dilation=(dh, dw),
-                     offset=((kh - sh) // 2, (kw - sw) // 2))
+        wargs = block_windows(tuple(img.mask.shape[1:]), tuple(centres.shape[1:3]))
         xyz, msk = img.xyz.to(device), img.mask.to(device)
         base, outs = None, {}
         for be in [b for b in backends if b in ("reference", "cpu")]:

@@ -205,8 +205,9 @@ class RegFormer(RegistrationModel, nn.Module):
             if margin is None or self.config.output_level == 3:
                 confidence = self.confidence(*clouds, transform)
             else:  # keep the coarse pose where the refined one lays clearly less structure onto the target
-                confidence = self.confidence(*clouds, transform)
-                coarse_score = self.confidence(*clouds, transforms[3], above=confidence + margin)
+                tmap = self.confidence.target_map(*clouds[2:])  # one target map for both poses
+                confidence = self.confidence(*clouds, transform, target_map=tmap)
+                coarse_score = self.confidence(*clouds, transforms[3], above=confidence + margin, target_map=tmap)
                 back = coarse_score > confidence + margin
                 transform = torch.where(back[:, None, None], transforms[3], transform)
                 confidence = torch.where(back, coarse_score, confidence)

@@ -177,6 +177,22 @@ def test_above_decides_every_comparison_exactly_and_skips_rivals_below_it():
         pc(s, ones(s), t, ones(t), cands[None], above=torch.zeros(5))
 
 
+def test_a_target_map_drawn_once_scores_alike():
+    src, tgt, T = _pair(3, 7.0, (-9.5, 1.2))
+    pc = PoseConfidence()
+    ones = lambda x: torch.ones(x.shape[:2], dtype=torch.bool)  # noqa: E731
+    s, t = src[None], tgt[None]
+    tmap = pc.target_map(t, ones(t))
+    assert tmap.shape == (1, 80, 80) and int(tmap.sum()) > 50
+    for pose in (T, _moved(T, 6.0), _moved(T, yaw=90.0)):
+        want = pc(s, ones(s), t, ones(t), pose[None].float())
+        assert torch.equal(pc(s, ones(s), t, ones(t), pose[None].float(), target_map=tmap), want)
+    cands = torch.stack([T, _moved(T, 6.0)])[None].float()
+    assert torch.equal(pc(s, ones(s), t, ones(t), cands, target_map=tmap), pc(s, ones(s), t, ones(t), cands))
+    with pytest.raises(ValueError, match="target_map"):
+        pc(s, ones(s), t, ones(t), T[None].float(), target_map=tmap[:, :40])
+
+
 def test_rival_settings_are_checked():
     for bad in (dict(rival_shift=-1.0), dict(rival_yaw_step_deg=0.0), dict(margin=0.0), dict(exclude_shift=-1.0)):
         with pytest.raises(ValueError, match="rival_shift"):

@@ -110,15 +110,14 @@ def test_real_kitti_levels():
     if "cpu" not in compiled_backends():
         pytest.skip("the C++ kernels are not built here")
     import lidarreg
+    from lidarreg.layers.surfels import block_windows
 
     scan = torch.from_numpy(kitti_scan(0)[:, :3])
     img = lidarreg.RangeProjection(lidarreg.get_sensor("hdl64"))([scan])
     for sh, sw, radius in ((4, 8, 0.5), (8, 16, 1.0), (16, 32, 2.0)):
         centres, cmask = img.xyz[:, ::sh, ::sw].contiguous(), img.mask[:, ::sh, ::sw]
-        kh, kw = 2 * sh, 2 * sw
-        dh, dw = max(1, kh // 16), max(1, kw // 32)
-        args = dict(block=(sh, sw), window=(-(-kh // dh), -(-kw // dw)), dilation=(dh, dw),
-                    offset=((kh - sh) // 2, (kw - sw) // 2), wrap=True)
+        args = dict(block_windows((64, 1792), tuple(cmask.shape[1:])), wrap=True)  # the windows of block_planes
+        assert args["block"] == (sh, sw)
         a = window_moments(img.xyz, img.mask, centres, radius, backend="cpu", **args)
         b = window_moments(img.xyz, img.mask, centres, radius, backend="reference", **args)
         assert torch.equal(a[0], b[0]) and torch.equal(a[3], b[3])

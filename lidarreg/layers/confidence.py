@@ -116,8 +116,11 @@ class PoseConfidence(nn.Module):
 
     @torch.no_grad()
     def forward(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
-                transform: Tensor, *, above: Tensor | None = None) -> Tensor:
+                transform: Tensor, *, above: Tensor | None = None, target_map: Tensor | None = None) -> Tensor:
         """See the class docstring.
+
+        ``target_map``: the target's (B, G, G) structure map from :meth:`target_map`, for a caller
+        that scores several poses against one target in separate calls (None: drawn here).
 
         ``above``: optional scores of the shape of the result. A pose whose share (an upper
         bound of its confidence) is at most its entry skips the rival search and returns its
@@ -138,9 +141,12 @@ class PoseConfidence(nn.Module):
         T = torch.where(finite[:, None, None], T, torch.eye(4, device=T.device).expand_as(T))
         src = src_xyz.detach().float().repeat_interleave(K, 0) if K > 1 else src_xyz.detach().float()
         moved = src @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
-        kw = dict(cell=self.cell, extent=self.extent, min_height=self.min_height)
-        smap = bev_structure_map(moved, src_mask.repeat_interleave(K, 0) if K > 1 else src_mask, **kw)
-        tmap = bev_structure_map(tgt_xyz, tgt_mask, **kw)
+        smap = bev_structure_map(moved, src_mask.repeat_interleave(K, 0) if K > 1 else src_mask, cell=self.cell,
+                                 extent=self.extent, min_height=self.min_height)
+        tmap = self.target_map(tgt_xyz, tgt_mask) if target_map is None else target_map
+        if tuple(tmap.shape) != (B, *smap.shape[1:]):
+            raise ValueError(f"target_map must be the ({B}, {smap.shape[1]}, {smap.shape[2]}) map of target_map(), "
+                             f"got {tuple(tmap.shape)}")
         if K > 1:
             tmap = tmap.repeat_interleave(K, 0)
         k = 2 * self.tolerance + 1
@@ -163,6 +169,12 @@ class PoseConfidence(nn.Module):
             conf = torch.where(need, conf * distinct, conf)
         conf = torch.where(finite, conf, torch.zeros_like(conf))
         return conf.view(B, K) if transform.ndim == 4 else conf
+
+    @torch.no_grad()
+    def target_map(self, tgt_xyz: Tensor, tgt_mask: Tensor) -> Tensor:
+        """The targets' structure maps that :meth:`forward` compares the moved sources with:
+        (B, M, 3) points, (B, M) mask -> (B, G, G)."""
+        return bev_structure_map(tgt_xyz, tgt_mask, cell=self.cell, extent=self.extent, min_height=self.min_height)
 
     def rivals(self, smap: Tensor, tmap: Tensor) -> Tensor:
         """The largest overlap of the rival placements: (B, G, G) structure maps of the moved

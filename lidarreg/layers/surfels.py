@@ -23,7 +23,7 @@ from lidarreg_ops import window_moments
 
 from .checks import check_tensor
 
-__all__ = ["block_planes"]
+__all__ = ["block_planes", "block_windows"]
 
 #: a window's pixels are strided down to at most this many rows and columns
 _WINDOW_ROWS, _WINDOW_COLS = 16, 32
@@ -61,6 +61,23 @@ def _smallest_eigenvector(cov: Tensor) -> tuple[Tensor, Tensor]:
     fallback[..., 2] = 1.0
     v = torch.where(n > 0, v / n.clamp_min(1e-300), fallback)
     return torch.stack([l1, l2, l3], -1).clamp_min(0), v.float()
+
+
+def block_windows(image_hw: tuple[int, int], level_hw: tuple[int, int], grow: int = 2) -> dict:
+    """The windows :func:`block_planes` fits a level's planes in, as the keyword arguments of
+    :func:`lidarreg_ops.window_moments`: blocks of ``(sh, sw) = (ceil(H / h), ceil(W / w))``
+    pixels, each point's window ``grow`` blocks wide and centred on its block, every ``dh``-th
+    row and ``dw``-th column of it so that at most 16 x 32 pixels take part.
+
+    Returns:
+        ``dict(block=(sh, sw), window=(kr, kc), dilation=(dh, dw), offset=(ph, pw))``.
+    """
+    (H, W), (h, w) = image_hw, level_hw
+    sh, sw = -(-H // h), -(-W // w)
+    kh, kw = sh * grow, sw * grow
+    dh, dw = max(1, kh // _WINDOW_ROWS), max(1, kw // _WINDOW_COLS)
+    return dict(block=(sh, sw), window=(-(-kh // dh), -(-kw // dw)), dilation=(dh, dw),
+                offset=((kh - sh) // 2, (kw - sw) // 2))
 
 
 def block_planes(image_xyz: Tensor, image_mask: Tensor, level_xyz: Tensor, level_mask: Tensor, *,
@@ -115,16 +132,9 @@ def block_planes(image_xyz: Tensor, image_mask: Tensor, level_xyz: Tensor, level
         raise ValueError(f"grow must be an int >= 1, got {grow!r}")
     if not (isinstance(min_rows, int) and min_rows >= 1):
         raise ValueError(f"min_rows must be an int >= 1, got {min_rows!r}")
-    sh, sw = -(-H // h), -(-W // w)
-    kh, kw = sh * grow, sw * grow
-    ph, pw = (kh - sh) // 2, (kw - sw) // 2
-    # at most _WINDOW_ROWS x _WINDOW_COLS pixels of a window take part (every dh-th row, dw-th column)
-    dh = max(1, kh // _WINDOW_ROWS)
-    dw = max(1, kw // _WINDOW_COLS)
     with torch.no_grad():
         cnt, _, cov, rows = window_moments(image_xyz.detach().float(), image_mask, level_xyz.detach().float(),
-                                           float(radius), block=(sh, sw), window=(-(-kh // dh), -(-kw // dw)),
-                                           dilation=(dh, dw), offset=(ph, pw), wrap=wrap)
+                                           float(radius), wrap=wrap, **block_windows((H, W), (h, w), grow))
         cnt, rows = cnt.reshape(B, h * w), rows.reshape(B, h * w)
         evals, normal = _smallest_eigenvector(cov.reshape(B, h * w, 6))
         ok = (cnt >= min_points) & level_mask.reshape(B, h * w) & (evals[..., 2] > 0)
