@@ -9,19 +9,22 @@ Prints, for ``regformer_pp_kitti`` (eval mode, no grad) on
 * the peak memory of one forward, and the parameter count;
 * the forward time at a custom 128 x 3584 sensor against 64 x 1792 (bar: <= 5 for 4x pixels);
 * ``register()`` of the bundled weights end to end (projection included) against GICP on the
-  same pair, alternated run by run: the medians and their ratio (bar: <= 1.0), and KISS-ICP's
+  pair 000005 -> 000000, alternated run by run: the medians and their ratio (bar: <= 1.0), and KISS-ICP's
   registration of the pair (:class:`lidarreg.evaluation.baselines.KissICPRegistration`, the
   target as its voxel map) in the same alternation when kiss-icp is installed.
 
 On a GPU (``--device cuda``): CUDA-synchronised timing after warm-up, fp32 and bf16.
 
-The process first lets malloc keep freed memory (:func:`lidarreg.runtime.keep_freed_memory`),
-as the ``lidarreg`` commands do; GICP runs in the same process, so both sides have it.
-``--plain`` leaves malloc as it is.
+The process first lets malloc keep freed memory (:func:`lidarreg.runtime.keep_freed_memory`)
+and, before torch loads, sets how idle OpenMP threads wait (:func:`lidarreg.runtime.openmp_wait`,
+``--wait``, default ``brief``), as the ``lidarreg`` commands other than ``train`` do (unless the
+environment sets it); GICP runs in the same process, so both sides have them. ``--plain``
+leaves malloc as it is; ``--wait default`` leaves OpenMP to its defaults.
 
 Usage::
 
-    python benchmarks/bench_model.py [--repeat 7] [--threads 2] [--device cpu|cuda] [--plain] [--json]
+    python benchmarks/bench_model.py [--repeat 7] [--threads 2] [--device cpu|cuda] [--plain]
+        [--wait brief|passive|default] [--json]
 """
 
 from __future__ import annotations
@@ -34,10 +37,27 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from lidarreg.runtime import OPENMP_WAITS, openmp_wait  # noqa: E402  (does not load torch)
+
+WAITS = (*OPENMP_WAITS, "default")
+
+
+def _early_wait() -> str:
+    """``--wait``, set before torch loads (the OpenMP runtime reads it once, when it loads)."""
+    ap = argparse.ArgumentParser(add_help=False)
+    ap.add_argument("--wait", default="brief", choices=WAITS)
+    wait = ap.parse_known_args()[0].wait
+    if wait != "default":
+        openmp_wait(wait)
+    return wait
+
+
+_early_wait()
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 import lidarreg  # noqa: E402
 import recipes  # noqa: E402
@@ -68,13 +88,18 @@ def main() -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--plain", action="store_true",
                     help="leave malloc as it is (the lidarreg commands keep freed memory, lidarreg.runtime)")
+    ap.add_argument("--wait", default="brief", choices=WAITS,
+                    help="how idle OpenMP threads wait (lidarreg.runtime.openmp_wait; default: as the commands)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     kept = False if args.plain else keep_freed_memory()  # for both sides: GICP runs in this process too
     device = torch.device(args.device)
     src, tgt = kitti_scan(0), kitti_scan(5)
+    import os
+
     res: dict = {"device": str(device), "threads": args.threads, "torch": torch.__version__,
-                 "keeps_freed_memory": kept}
+                 "keeps_freed_memory": kept, "openmp_wait": args.wait,
+                 "openmp_env": {k: os.environ.get(k) for k in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}}
 
     model = recipes.create_model("regformer_pp_kitti").to(device).eval()
     res["parameters"] = model.num_parameters()
@@ -112,6 +137,7 @@ def main() -> int:
     if device.type == "cpu":
         import small_gicp
 
+        src, tgt = tgt, src  # the pair 000005 -> 000000
         src64, tgt64 = src[:, :3].astype(np.float64), tgt[:, :3].astype(np.float64)
         bundled = recipes.load_pretrained().eval()
         bundled.register(src, tgt)
@@ -150,7 +176,8 @@ def main() -> int:
         print(json.dumps(res, indent=2))
         return 0
     print(f"device {device} {res.get('gpu', '')}, torch {torch.__version__}, {args.threads} threads, "
-          f"malloc {'keeps freed memory' if kept else 'unchanged'}")
+          f"malloc {'keeps freed memory' if kept else 'unchanged'}, OpenMP wait "
+          + (" ".join(f"{k}={v}" for k, v in res["openmp_env"].items() if v is not None) or "default"))
     print(f"regformer_pp_kitti: {res['parameters']:,} parameters")
     print(f"forward (64x1792, ring rows)     {res['forward_ms']:9.1f} ms   peak {res['forward_peak_mib'] or 0:.0f} MiB")
     if "forward_bf16_ms" in res:

@@ -1,4 +1,4 @@
-"""Process settings that make CPU work fast: the memory allocator.
+"""Process settings that make CPU work fast: the memory allocator and how idle threads wait.
 
 A network step on the CPU allocates and frees tensors of tens of megabytes many times (the
 refiner's neighbourhoods at the finest level are ``B x 16 x 224 x 10`` rows of 64 to 128
@@ -23,15 +23,37 @@ True
 
 It changes no result, only where memory comes from. Other C libraries (musl, macOS,
 Windows) have no such switch; there it returns False and changes nothing.
+
+:func:`openmp_wait` sets how torch's OpenMP threads wait between parallel regions, for a
+process that has not loaded torch yet (the runtime reads it once, when it loads). A
+registration runs some 1,600 short parallel regions (element-wise operations on images and
+clouds, small matrix products); threads that sleep at once after each (``"passive"``,
+``OMP_WAIT_POLICY=PASSIVE``) must be woken for the next, tens of microseconds each on a
+virtual machine, and threads that spin long (OpenMP's default) take a core from whatever else
+runs. ``"brief"`` keeps passive waiting but spins ``GOMP_SPINCOUNT`` = 1000 times first (tens
+of microseconds): on an idle machine a registration then runs about a third faster than with
+passive waiting, and on a busy one it loses less than OpenMP's default spinning does
+(measured in docs/recipes.md, Speed on the CPU). The ``lidarreg`` commands use ``"brief"``, and
+``"passive"`` for training (long steps of large operations, on shared cores), unless the
+environment sets either variable. ``GOMP_SPINCOUNT``
+is GNU OpenMP's (the runtime of the PyPI torch for Linux); other runtimes read the policy only.
+It changes no result.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import sys
 
-__all__ = ["keep_freed_memory", "keeps_freed_memory", "release_freed_memory"]
+__all__ = ["OPENMP_WAITS", "keep_freed_memory", "keeps_freed_memory", "openmp_wait", "release_freed_memory"]
+
+#: the environment of each :func:`openmp_wait` policy
+OPENMP_WAITS: dict[str, dict[str, str]] = {
+    "passive": {"OMP_WAIT_POLICY": "PASSIVE"},
+    "brief": {"OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": "1000"},
+}
 
 # glibc <malloc.h>
 _M_TRIM_THRESHOLD = -1
@@ -97,4 +119,25 @@ def release_freed_memory() -> bool:
         return False
     libc.malloc_trim.argtypes = (ctypes.c_size_t,)
     libc.malloc_trim(0)
+    return True
+
+
+def openmp_wait(policy: str) -> bool:
+    """Set how torch's idle OpenMP threads wait: ``"passive"`` or ``"brief"`` (module docstring).
+
+    Call it before torch is imported: the OpenMP runtime reads its environment once, when it
+    loads. A setting of the environment (``OMP_WAIT_POLICY`` or ``GOMP_SPINCOUNT``) wins.
+
+    Returns:
+        True where the policy is set; False where the environment sets one of the variables
+        or torch is loaded already (nothing is changed then).
+
+    Raises:
+        ValueError: an unknown policy.
+    """
+    if policy not in OPENMP_WAITS:
+        raise ValueError(f"policy must be one of {sorted(OPENMP_WAITS)}, got {policy!r}")
+    if "torch" in sys.modules or any(k in os.environ for k in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")):
+        return False
+    os.environ.update(OPENMP_WAITS[policy])
     return True

@@ -418,17 +418,36 @@ def test_bench_times_a_method_against_gicp():
     assert res.exit_code != 0
 
 
-def test_cli_threads_wait_passively_unless_told_otherwise():
-    """The CLI sets OMP_WAIT_POLICY=PASSIVE before torch loads (threads that spin collapse on a
-    shared machine), and leaves a value the user gave alone."""
+def test_cli_threads_wait_as_the_command_needs_unless_told_otherwise():
+    """Before torch loads, the CLI makes training wait passively (threads that spin collapse on
+    a shared machine) and the other commands spin briefly first (registration's many short
+    parallel regions), and leaves a setting of the user's alone."""
     import os
     import subprocess
     import sys
 
-    code = "import lidarreg.cli, os, sys; print(os.environ['OMP_WAIT_POLICY'], 'torch' in sys.modules)"
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["PASSIVE", "False"]
-    out = subprocess.run([sys.executable, "-c", code], env={**env, "OMP_WAIT_POLICY": "ACTIVE"},
-                         capture_output=True, text=True, check=True)
-    assert out.stdout.split()[0] == "ACTIVE"
+    code = ("import contextlib, io, os, sys, lidarreg.cli as c\n"
+            "with contextlib.redirect_stdout(io.StringIO()): c.main([sys.argv[1], '--help'])\n"
+            "print(os.environ.get('OMP_WAIT_POLICY'), os.environ.get('GOMP_SPINCOUNT'), 'torch' in sys.modules)")
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+
+    def policy(command: str, **extra: str) -> list[str]:
+        out = subprocess.run([sys.executable, "-c", code, command], env={**env, **extra}, capture_output=True,
+                             text=True, check=True)
+        return out.stdout.split()
+
+    assert policy("train") == ["PASSIVE", "None", "False"]
+    assert policy("register") == ["PASSIVE", "1000", "False"]
+    assert policy("odometry") == ["PASSIVE", "1000", "False"]
+    assert policy("register", OMP_WAIT_POLICY="ACTIVE") == ["ACTIVE", "None", "False"]
+    assert policy("train", GOMP_SPINCOUNT="10") == ["None", "10", "False"]
+
+
+def test_openmp_wait_leaves_a_loaded_runtime_and_rejects_unknown_policies():
+    import torch  # noqa: F401  (loaded: too late to set)
+
+    from lidarreg.runtime import openmp_wait
+
+    assert openmp_wait("brief") is False
+    with pytest.raises(ValueError, match="policy must be one of"):
+        openmp_wait("spin")

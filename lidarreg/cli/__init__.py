@@ -4,12 +4,14 @@ Every command has ``--help`` with an example; long-running ones show a progress 
 ``--json`` prints machine-readable output. User errors exit with status 2 and one line
 naming the problem (no traceback).
 
-The commands run torch's OpenMP threads with ``OMP_WAIT_POLICY=PASSIVE`` unless the
-environment sets it: idle threads then sleep instead of spinning, so a command does not
-collapse when another process holds a core. On two CPU cores, a training step of
-``regformer_pp_kitti`` (64 x 1792, batch 1, 2 threads) took 0.89 s idle and 2.95 s with one
-core busy by default, against 0.92 s and 1.46 s with passive waiting (one thread, busy:
-1.35 s). It is read when torch loads, which for the CLI is after this module.
+Before torch loads, the commands set how its idle OpenMP threads wait
+(:func:`lidarreg.runtime.openmp_wait`) unless the environment sets it: ``lidarreg train``
+waits passively (``OMP_WAIT_POLICY=PASSIVE``: idle threads sleep, so training does not collapse
+when another process holds a core; on two CPU cores a training step of ``regformer_pp_kitti``,
+64 x 1792, batch 1, 2 threads, took 0.89 s idle and 2.95 s with one core busy by default,
+against 0.92 s and 1.46 s passive), the other commands spin briefly first (``"brief"``:
+registration runs many short parallel regions, and waking sleeping threads for each costs
+about a third of its time on an idle machine).
 
 Every command also lets ``malloc`` keep freed memory for reuse
 (:func:`lidarreg.runtime.keep_freed_memory`): large tensors then no longer come as fresh,
@@ -19,21 +21,21 @@ of a registration on the CPU.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import typer
 
 from . import bench, demo, evaluate, info, odometry, register, simulate, train  # noqa: F401  (register the commands)
-from ..runtime import keep_freed_memory
+from ..runtime import keep_freed_memory, openmp_wait
 from ._app import UserError, app, run, user_errors
 
 __all__ = ["UserError", "app", "main", "user_errors"]
 
 
 @app.callback()
-def _root() -> None:
+def _root(ctx: typer.Context) -> None:
     """LiDAR point-cloud registration with RegFormer / RegFormer++ layers."""
+    openmp_wait("passive" if ctx.invoked_subcommand == "train" else "brief")  # before torch loads
     keep_freed_memory()
 
 
