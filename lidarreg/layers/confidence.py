@@ -140,7 +140,7 @@ class PoseConfidence(nn.Module):
         finite = torch.isfinite(T).flatten(1).all(1)
         T = torch.where(finite[:, None, None], T, torch.eye(4, device=T.device).expand_as(T))
         src = src_xyz.detach().float().repeat_interleave(K, 0) if K > 1 else src_xyz.detach().float()
-        moved = src @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
+        moved = torch.baddbmm(T[:, None, :3, 3], src, T[:, :3, :3].transpose(1, 2))  # R p + t, in one pass
         smap = bev_structure_map(moved, src_mask.repeat_interleave(K, 0) if K > 1 else src_mask, cell=self.cell,
                                  extent=self.extent, min_height=self.min_height)
         tmap = self.target_map(tgt_xyz, tgt_mask) if target_map is None else target_map
