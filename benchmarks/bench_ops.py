@@ -12,7 +12,8 @@ the reference and the peak memory of one call:
 Also: ``range_scatter`` (the projection's scatter), ``shift_overlap`` (the BEV search's
 correlation: scan 0's structure map rotated by 240 yaws against scan 5's, shifts of up to 16
 cells), ``slot_max`` (the finest set upconv's pooling, forward and backward, against
-``torch.max``), ``cell_height_span`` (a structure map of scans 0 and 5), ``window_moments`` (the refiner's plane fits of scan 0's level-0 and level-1
+``torch.max``), ``cell_height_span`` (a structure map of scans 0 and 5), ``cell_lowest_z`` and
+``cell_plane_sums`` (the ground plane's passes over scans 0 and 5), ``window_moments`` (the refiner's plane fits of scan 0's level-0 and level-1
 points to its dense image) and ``gather_points`` against a plain copy of the same number of bytes (the bound any
 gather kernel could reach).
 
@@ -182,6 +183,23 @@ def main() -> int:
         results.append(dict(op="cell_height_span", case=f"2 x {n} points -> 80x80 cells", backend=be, ms=ms,
                             speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
     results[-1]["identical"] = all(torch.equal(o, outs["reference"]) for o in outs.values())
+
+    # cell_lowest_z, cell_plane_sums: the passes of the ground plane over a pair
+    coef = torch.tensor([[0.0, 0.0, -1.73]] * 2, device=device)
+    ring = dict(cell=1.0, r_min=2.0, r_max=20.0)
+    for op, call in (("cell_lowest_z", lambda be: lidarreg_ops.cell_lowest_z(pair, pmask, **ring, backend=be)),
+                     ("cell_plane_sums", lambda be: lidarreg_ops.cell_plane_sums(pair, pmask, coef, **ring, band=0.1,
+                                                                                 backend=be))):
+        base, outs = None, {}
+        for be in [b for b in backends if b in ("reference", "cpu")]:
+            fn = lambda be=be, call=call: call(be)  # noqa: E731
+            ms = median_ms(fn, device, repeat=args.repeat)
+            base = ms if be == "reference" else base
+            outs[be] = fn()
+            results.append(dict(op=op, case=f"2 x {n} points -> 40x40 cells of the 2-20 m ring", backend=be, ms=ms,
+                                speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
+        same = (lambda a, b: all(torch.equal(x, y) for x, y in zip(a, b))) if op == "cell_plane_sums" else torch.equal
+        results[-1]["identical"] = all(same(o, outs["reference"]) for o in outs.values())
 
     # window_moments: the plane fits of block_planes at levels 0 and 1 of a 64 x 1792 scan
     img = lidarreg.RangeProjection("hdl64")([torch.from_numpy(kitti_scan(0)[:, :3])])

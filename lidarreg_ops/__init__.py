@@ -13,6 +13,7 @@ implementations:
 | ``slot_max`` | ``reference.slot_max`` | C++/OpenMP kernel (forward and backward) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``cell_height_span`` | ``reference.cell_height_span`` | C++/OpenMP kernel | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``window_moments`` | ``reference.window_moments`` | C++/OpenMP kernel | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
+| ``cell_lowest_z``, ``cell_plane_sums`` | ``reference.ground_cells`` | C++/OpenMP kernels | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``gather_points`` | none (the op is plain PyTorch) | none | none | none |
 
 The references (:mod:`lidarreg_ops.reference`) are plain PyTorch on any device: the
@@ -26,6 +27,7 @@ from ._backend import BACKENDS, BackendUnavailableError
 from ._build import LidarregOpsBuildWarning, build, cache_dir, ensure_loaded, extension_status
 from .cell_height_span import cell_height_span
 from .gather import gather_points
+from .ground_cells import cell_lowest_z, cell_plane_sums
 from .knn import knn_points, radius_search
 from .neighbour_mlp_max import neighbour_mlp_max
 from .range_scatter import range_scatter
@@ -41,6 +43,8 @@ __all__ = [
     "build",
     "cache_dir",
     "cell_height_span",
+    "cell_lowest_z",
+    "cell_plane_sums",
     "ensure_loaded",
     "extension_status",
     "gather_points",

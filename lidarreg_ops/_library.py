@@ -33,6 +33,11 @@ LIB.define(
     "window_moments(Tensor image, Tensor mask, Tensor centres, float radius, int sh, int sw, int kr, int kc, "
     "int dh, int dw, int ph, int pw, bool wrap) -> (Tensor, Tensor, Tensor, Tensor)"
 )
+LIB.define("cell_lowest_z(Tensor xyz, Tensor mask, float cell, float r_min, float r_max, int grid) -> Tensor")
+LIB.define(
+    "cell_plane_sums(Tensor xyz, Tensor mask, Tensor coef, float cell, float r_min, float r_max, int grid, "
+    "float band) -> (Tensor, Tensor)"
+)
 LIB.define("slot_max_backward(Tensor grad, Tensor index, int k) -> Tensor")
 
 
@@ -92,6 +97,17 @@ def _window_moments_fake(image, mask, centres, radius, sh, sw, kr, kc, dh, dw, p
     B, h, w = centres.shape[0], centres.shape[1], centres.shape[2]
     return (centres.new_empty((B, h, w), dtype=torch.int32), centres.new_empty((B, h, w, 3), dtype=torch.float64),
             centres.new_empty((B, h, w, 6), dtype=torch.float64), centres.new_empty((B, h, w), dtype=torch.int32))
+
+
+@torch.library.register_fake("lidarreg::cell_lowest_z")
+def _cell_lowest_z_fake(xyz, mask, cell, r_min, r_max, grid):
+    return xyz.new_empty((xyz.shape[0], grid * grid))
+
+
+@torch.library.register_fake("lidarreg::cell_plane_sums")
+def _cell_plane_sums_fake(xyz, mask, coef, cell, r_min, r_max, grid, band):
+    B = xyz.shape[0]
+    return xyz.new_empty((B, grid * grid, 3)), xyz.new_empty((B, grid * grid), dtype=torch.long)
 
 
 def has_kernel(op: str, device_type: str) -> bool:

@@ -105,6 +105,11 @@ def test_registered_ops_pass_opcheck():
     torch.library.opcheck(torch.ops.lidarreg.slot_max.default, (torch.randn(5, 3, 4),))
     torch.library.opcheck(torch.ops.lidarreg.cell_height_span.default,
                           (torch.randn(2, 50, 3) * 3, torch.rand(2, 50) < 0.8, 1.0, 4.0, 8))
+    torch.library.opcheck(torch.ops.lidarreg.cell_lowest_z.default,
+                          (torch.randn(2, 50, 3) * 3, torch.rand(2, 50) < 0.8, 1.0, 0.5, 4.0, 8))
+    torch.library.opcheck(torch.ops.lidarreg.cell_plane_sums.default,
+                          (torch.randn(2, 50, 3) * 3, torch.rand(2, 50) < 0.8, torch.randn(2, 3) * 0.1, 1.0, 0.5,
+                           4.0, 8, 0.5))
     torch.library.opcheck(torch.ops.lidarreg.window_moments.default,
                           (torch.randn(2, 4, 16, 3), torch.rand(2, 4, 16) < 0.7, torch.randn(2, 2, 2, 3), 2.0,
                            2, 8, 4, 16, 1, 1, 1, 4, True))

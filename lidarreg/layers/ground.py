@@ -15,8 +15,10 @@ robustly:
 3. two last fits go through the mean of each cell's points within 0.1 m of the plane (a
    cell's lowest point lies below the road by the range noise, the mean does not).
 
-:func:`level_rotation` is the smallest rotation that turns a plane normal into ``+z``.
-No parameters, no gradient.
+The passes over the points run as :func:`lidarreg_ops.cell_lowest_z` and
+:func:`lidarreg_ops.cell_plane_sums` (C++ kernels, plain-PyTorch references). A point is in the
+ring where ``r_min^2 <= x^2 + y^2 < r_max^2``. :func:`level_rotation` is the smallest rotation
+that turns a plane normal into ``+z``. No parameters, no gradient.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ from typing import NamedTuple
 
 import torch
 from torch import Tensor
+
+from lidarreg_ops import cell_lowest_z, cell_plane_sums
 
 from .checks import check_mask, check_tensor
 
@@ -72,16 +76,9 @@ def ground_plane(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, r_min: float =
                          f"r_min={r_min}, r_max={r_max}")
     B = xyz.shape[0]
     p = xyz.detach().float()
-    G = int(math.ceil(2 * r_max / cell))
-    N = p.shape[1]
-    r = p[..., :2].norm(dim=-1)
-    ok = mask & (r >= r_min) & (r < r_max) & torch.isfinite(p[..., 2])  # r < r_max: x and y are finite
-    sel = ok.reshape(-1).nonzero().squeeze(1)  # the points within the ring of cells, in order
-    pts, pts_batch = p.reshape(-1, 3).index_select(0, sel), torch.div(sel, N, rounding_mode="floor")
-    ij = torch.floor((pts[:, :2] + r_max) / cell).long().clamp(0, G - 1)
-    lin = pts_batch * (G * G) + ij[:, 0] * G + ij[:, 1]
-    z = torch.full((B * G * G,), math.inf, device=p.device).scatter_reduce(0, lin, pts[:, 2], "amin")
-    z = z.view(B, G * G)
+    G = int(math.ceil(2 * r_max / cell))  # the ops' grid
+    ring = dict(cell=cell, r_min=r_min, r_max=r_max)
+    z = cell_lowest_z(p, mask, **ring)  # (B, G * G) the lowest point of every cell of the ring
     has = torch.isfinite(z)
     axis = (torch.arange(G, device=p.device, dtype=torch.float32) + 0.5) * cell - r_max
     x = axis[:, None].expand(G, G).reshape(-1)[None].expand(B, -1)
@@ -105,14 +102,8 @@ def ground_plane(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, r_min: float =
     # then to the mean of each cell's points near the plane: the lowest point of a cell lies
     # below the road by its noise, the mean does not
     for _ in range(2):
-        c = coef.index_select(0, pts_batch)
-        plane = pts[:, 0] * c[:, 0] + pts[:, 1] * c[:, 1] + c[:, 2]
-        near = ((pts[:, 2] - plane).abs() < _FINAL_BAND).nonzero().squeeze(1)
-        cell_of, near_pts = lin.index_select(0, near), pts.index_select(0, near)
-        # per-cell sums, a coordinate at a time (a 1-D index_add runs 2x faster than one of rows)
-        sums = torch.stack([torch.zeros(B * G * G, device=p.device).index_add_(0, cell_of, near_pts[:, i].contiguous())
-                            for i in range(3)], -1).view(B, G * G, 3)
-        n_pts = torch.bincount(cell_of, minlength=B * G * G).to(sums.dtype).view(B, G * G)
+        sums, n_pts = cell_plane_sums(p, mask, coef, band=_FINAL_BAND, **ring)
+        n_pts = n_pts.to(sums.dtype)
         mean = sums / n_pts.clamp_min(1.0)[..., None]
         cells = torch.stack([mean[..., 0], mean[..., 1], torch.ones_like(n_pts)], -1)
         coef, count = fit(cells, mean[..., 2], (n_pts > 0).float(), coef)
