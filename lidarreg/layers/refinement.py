@@ -232,7 +232,8 @@ class SetUpConv(nn.Module):
         # the valid neighbours, with no masking pass (and their gradients add up to the same)
         nb = nbrs >= 0
         first_nbr = nbrs.gather(-1, nb.to(torch.uint8).argmax(-1, keepdim=True))
-        h = self.mlp[1](rows.gather(y, torch.where(nb, nbrs, first_nbr)) + z.unsqueeze(-2))  # (n, k, m), in place
+        h = rows.gather(y, torch.where(nb, nbrs, first_nbr)).add_(z.unsqueeze(-2))  # (n, k, m): a fresh tensor, added in place
+        h = self.mlp[1](h)  # in place
         # max with the index of the winner: its backward writes the gradient to the winners
         # (amax's spreads it over ties, an (n, k, C) comparison; ties here are the repeats);
         # slot_max is torch.max(dim=-2) in one pass
