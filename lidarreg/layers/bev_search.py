@@ -67,12 +67,16 @@ def pad_clouds(clouds, device=None) -> tuple[Tensor, Tensor]:
         mask = torch.isfinite(p).all(-1)
         return (p if bool(mask.all()) else p.nan_to_num(0.0, 0.0, 0.0))[None], mask[None]
     n = max(p.shape[0] for p in pts)
-    xyz = torch.zeros(len(pts), n, 3, device=device)
+    xyz = torch.empty(len(pts), n, 3, device=device)
     mask = torch.zeros(len(pts), n, dtype=torch.bool, device=device)
     for b, p in enumerate(pts):
-        p = p.to(device=device, dtype=torch.float32)
-        xyz[b, : p.shape[0]] = p.nan_to_num(0.0, 0.0, 0.0)
-        mask[b, : p.shape[0]] = torch.isfinite(p).all(-1)
+        m = p.shape[0]
+        xyz[b, :m] = p  # (a copy into float32)
+        xyz[b, m:] = 0.0
+        ok = torch.isfinite(xyz[b, :m]).all(-1)
+        mask[b, :m] = ok
+        if not bool(ok.all()):
+            xyz[b, :m].nan_to_num_(0.0, 0.0, 0.0)
     return xyz, mask
 
 
