@@ -88,7 +88,7 @@ VARIANTS = [
           bev_far_judge="confidence", bev_retry_confidence=0.3, bev_far_candidates=12, bev_far_cell=1.0,
           refine_fallback_margin=0.05,
           refine_match_radius=(0.5, 1.0, 2.0), refine_match_tangent=0.05,
-          refine_source_keep=(2, 2, 1), refine_k_target=(6, 4, 4), refine_windows=((9, 31), (7, 25), (5, 15)))),
+          refine_source_keep=(2, 2, 1), refine_k_target=(2, 3, 3), refine_windows=((9, 31), (7, 25), (5, 15)))),
     ("regformer_kitti_bev", regformer_kitti,
      "RegFormer for KITTI, coarse yaw and translation by BEV structure search", _BEV, dict(coarse_pose="bev_search")),
     ("regformer_pp_nuscenes_bev", regformer_pp_nuscenes,
