@@ -13,7 +13,8 @@ Also: ``range_scatter`` (the projection's scatter), ``shift_overlap`` (the BEV s
 correlation: scan 0's structure map rotated by 240 yaws against scan 5's, shifts of up to 16
 cells), ``slot_max`` (the finest set upconv's pooling, forward and backward, against
 ``torch.max``), ``cell_height_span`` (a structure map of scans 0 and 5), ``cell_lowest_z`` and
-``cell_plane_sums`` (the ground plane's passes over scans 0 and 5), ``window_moments`` (the refiner's plane fits of scan 0's level-0 and level-1
+``cell_plane_sums`` (the ground plane's passes over scans 0 and 5), ``scan_rings`` (the lasers of
+scan 0 from its point order), ``window_moments`` (the refiner's plane fits of scan 0's level-0 and level-1
 points to its dense image) and ``gather_points`` against a plain copy of the same number of bytes (the bound any
 gather kernel could reach).
 
@@ -200,6 +201,23 @@ def main() -> int:
                                 speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
         same = (lambda a, b: all(torch.equal(x, y) for x, y in zip(a, b))) if op == "cell_plane_sums" else torch.equal
         results[-1]["identical"] = all(same(o, outs["reference"]) for o in outs.values())
+
+    # scan_rings: the lasers of scan 0 from the order of its points
+    from lidarreg.layers.projection import _MAX_JUMP, _scan_angles
+
+    x, finite, az, elev = _scan_angles(torch.from_numpy(kitti_scan(0)[:, :3]))
+    sel = (finite & ((x[0] != 0) | (x[1] != 0))).nonzero().squeeze(1)
+    az, elev = az[sel].to(device), elev[sel].to(device)
+    base, outs = None, {}
+    for be in [b for b in backends if b in ("reference", "cpu")]:
+        fn = lambda be=be: lidarreg_ops.scan_rings(az, elev, max_jump=_MAX_JUMP, backend=be)  # noqa: E731
+        ms = median_ms(fn, device, repeat=args.repeat)
+        base = ms if be == "reference" else base
+        outs[be] = fn()
+        results.append(dict(op="scan_rings", case=f"{az.numel()} points of a KITTI scan -> 64 lasers", backend=be,
+                            ms=ms, speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
+    results[-1]["identical"] = all(torch.equal(o[0], outs["reference"][0]) and torch.equal(o[1], outs["reference"][1])
+                                   for o in outs.values())
 
     # window_moments: the plane fits of block_planes at levels 0 and 1 of a 64 x 1792 scan
     img = lidarreg.RangeProjection("hdl64")([torch.from_numpy(kitti_scan(0)[:, :3])])

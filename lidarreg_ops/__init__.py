@@ -13,6 +13,7 @@ implementations:
 | ``slot_max`` | ``reference.slot_max`` | C++/OpenMP kernel (forward and backward) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``cell_height_span`` | ``reference.cell_height_span`` | C++/OpenMP kernel | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``window_moments`` | ``reference.window_moments`` | C++/OpenMP kernel | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
+| ``scan_rings`` | ``reference.scan_rings`` | C++ kernel (one sequential pass) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``cell_lowest_z``, ``cell_plane_sums`` | ``reference.ground_cells`` | C++/OpenMP kernels | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``gather_points`` | none (the op is plain PyTorch) | none | none | none |
 
@@ -31,6 +32,7 @@ from .ground_cells import cell_lowest_z, cell_plane_sums
 from .knn import knn_points, radius_search
 from .neighbour_mlp_max import neighbour_mlp_max
 from .range_scatter import range_scatter
+from .scan_rings import scan_rings
 from .shift_overlap import shift_overlap
 from .slot_max import slot_max
 from .window_moments import window_moments
@@ -52,6 +54,7 @@ __all__ = [
     "neighbour_mlp_max",
     "radius_search",
     "range_scatter",
+    "scan_rings",
     "shift_overlap",
     "slot_max",
     "window_moments",

@@ -59,6 +59,7 @@ _EXTENSIONS: dict[str, dict] = {
             "window_moments/window_moments_cpu.cpp",
             "cell_height_span/cell_height_span_cpu.cpp",
             "ground_cells/ground_cells_cpu.cpp",
+            "scan_rings/scan_rings_cpu.cpp",
         ],
         # no FP contraction: the kernels must round exactly like the reference
         "extra_cflags": ["-O3", "-fopenmp", "-ffp-contract=off"],

@@ -38,6 +38,7 @@ LIB.define(
     "cell_plane_sums(Tensor xyz, Tensor mask, Tensor coef, float cell, float r_min, float r_max, int grid, "
     "float band) -> (Tensor, Tensor)"
 )
+LIB.define("scan_rings(Tensor az, Tensor elev, float max_jump, int reach) -> (Tensor, Tensor)")
 LIB.define("slot_max_backward(Tensor grad, Tensor index, int k) -> Tensor")
 
 
@@ -108,6 +109,11 @@ def _cell_lowest_z_fake(xyz, mask, cell, r_min, r_max, grid):
 def _cell_plane_sums_fake(xyz, mask, coef, cell, r_min, r_max, grid, band):
     B = xyz.shape[0]
     return xyz.new_empty((B, grid * grid, 3)), xyz.new_empty((B, grid * grid), dtype=torch.long)
+
+
+@torch.library.register_fake("lidarreg::scan_rings")
+def _scan_rings_fake(az, elev, max_jump, reach):
+    return az.new_empty(az.shape, dtype=torch.long), az.new_empty((2,), dtype=torch.long)
 
 
 def has_kernel(op: str, device_type: str) -> bool:

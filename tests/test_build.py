@@ -105,6 +105,9 @@ def test_registered_ops_pass_opcheck():
     torch.library.opcheck(torch.ops.lidarreg.slot_max.default, (torch.randn(5, 3, 4),))
     torch.library.opcheck(torch.ops.lidarreg.cell_height_span.default,
                           (torch.randn(2, 50, 3) * 3, torch.rand(2, 50) < 0.8, 1.0, 4.0, 8))
+    torch.library.opcheck(torch.ops.lidarreg.scan_rings.default,
+                          (torch.linspace(-3.0, 3.0, 40, dtype=torch.float64).repeat(2),
+                           torch.randn(80, dtype=torch.float64), 0.087, 4))
     torch.library.opcheck(torch.ops.lidarreg.cell_lowest_z.default,
                           (torch.randn(2, 50, 3) * 3, torch.rand(2, 50) < 0.8, 1.0, 0.5, 4.0, 8))
     torch.library.opcheck(torch.ops.lidarreg.cell_plane_sums.default,

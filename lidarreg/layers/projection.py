@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from lidarreg_ops import range_scatter
+from lidarreg_ops import range_scatter, scan_rings
 
 from ..sensors import ROW_MODES, Sensor, get_sensor
 from .range_image import ProjectionStats, RangeImage
@@ -73,45 +73,18 @@ def _scan_angles(xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.T
 def _laser_major_rings(az: torch.Tensor, elev: torch.Tensor, max_rings: int | None) -> tuple[torch.Tensor | None, str]:
     """Rings of points stored laser by laser (KITTI), or None and why not.
 
-    ``az``, ``elev``: (n,) azimuth and elevation (radians) of the usable points in scan order.
+    ``az``, ``elev``: (n,) azimuth and elevation (radians) of the usable points in scan order
+    (:func:`lidarreg_ops.scan_rings` unwraps the azimuth into a phase and moves every boundary
+    to the largest elevation jump within 4 points of it).
     """
-    step = torch.remainder(torch.diff(az) + math.pi, 2 * math.pi) - math.pi
-    jumps = int(torch.count_nonzero(step.abs() > _MAX_JUMP)) / max(step.numel(), 1)
+    ring, stats = scan_rings(az, elev, max_jump=_MAX_JUMP, reach=4)
+    jumps, count = (int(v) for v in stats.tolist())
+    jumps = jumps / max(az.numel() - 1, 1)
     if jumps > _MAX_JUMP_FRACTION:
         return None, f"{100 * jumps:.1f}% of consecutive points are more than 5 degrees apart in azimuth"
-    # the sign of the (lower) median step, without a selection: s_m >= 0 for m = (n - 1) // 2
-    # exactly when at most m steps are negative
-    direction = 1.0 if int((step < 0).sum()) <= (step.numel() - 1) // 2 else -1.0
-    phase = step.new_zeros(step.numel() + 1)
-    torch.cumsum(step if direction > 0 else -step, 0, out=phase[1:])
-    # a laser's points are contiguous: once the phase has crossed a turn, points that
-    # jitter back across it stay in the new ring (cummax keeps the rings monotone; the
-    # first point's phase is 0, its ring 0)
-    r = torch.cummax(torch.floor(phase / (2 * math.pi)).long(), 0).values
-    count = int(r.max()) + 1
-    if count > 1:
-        r = _refine_splits(elev, r)
     if max_rings is not None and not (max_rings / 2 <= count <= max_rings):
         return None, f"the azimuth makes {count} turns but the sensor has {max_rings} lasers"
-    return r, ""
-
-
-def _refine_splits(elev: torch.Tensor, r: torch.Tensor, reach: int = 4) -> torch.Tensor:
-    """Move each ring boundary to the largest elevation jump within ``reach`` points.
-
-    The phase puts a boundary where the azimuth passes that of the first point, but
-    every laser starts a few hundredths of a degree earlier or later; the true start
-    of a laser is where the elevation jumps by a beam spacing.
-    """
-    n = elev.shape[0]
-    starts = torch.nonzero(torch.diff(r)).flatten() + 1  # first point of each new ring
-    offsets = torch.arange(-reach, reach + 1, device=elev.device)
-    cand = (starts[:, None] + offsets).clamp(1, n - 1)
-    jump = (elev[cand] - elev[cand - 1]).abs()  # the elevation jump between each candidate and its predecessor
-    best = cand.gather(1, jump.argmax(1, keepdim=True)).flatten()
-    best = torch.cummax(best, 0).values  # keep the boundaries in order
-    # the ring of point i: the number of boundaries at or before it
-    return torch.cumsum(torch.bincount(best, minlength=n)[:n], 0)
+    return ring, ""
 
 
 def _firing_major_rings(az: torch.Tensor, usable: torch.Tensor, lasers: int) -> tuple[torch.Tensor | None, str]:
