@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import statistics
 import sys
 import time
@@ -95,8 +96,6 @@ def main() -> int:
     kept = False if args.plain else keep_freed_memory()  # for both sides: GICP runs in this process too
     device = torch.device(args.device)
     src, tgt = kitti_scan(0), kitti_scan(5)
-    import os
-
     res: dict = {"device": str(device), "threads": args.threads, "torch": torch.__version__,
                  "keeps_freed_memory": kept, "openmp_wait": args.wait,
                  "openmp_env": {k: os.environ.get(k) for k in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}}

@@ -19,7 +19,7 @@ from typing import Callable, Iterable
 
 import torch
 
-__all__ = ["BACKENDS", "BackendUnavailableError", "resolve_backend"]
+__all__ = ["BACKENDS", "BackendUnavailableError", "resolve_backend", "resolve_kernel_backend"]
 
 BACKENDS = ("reference", "cpu", "cuda")
 
@@ -74,3 +74,15 @@ def resolve_backend(
     if reason is not None:
         raise BackendUnavailableError(f"{op}: backend={backend!r} is not available: {reason}")
     return backend
+
+
+def resolve_kernel_backend(op: str, backend: str | None, device: torch.device,
+                           choices: Iterable[str] = ("reference", "cpu")) -> str:
+    """:func:`resolve_backend` for an op whose kernels are the compiled ``lidarreg::<op>``:
+    their availability comes from the build, and traced code (``torch.compile``) runs the
+    reference unless a backend is named."""
+    from . import _build
+
+    if backend is None and torch.compiler.is_compiling():
+        backend = "reference"
+    return resolve_backend(op, backend, device, lambda kind: _build.kernel_unavailable_reason(op, kind), choices)

@@ -14,18 +14,12 @@ from __future__ import annotations
 
 import torch
 
-from . import _build, _library  # noqa: F401
-from ._backend import resolve_backend
+from . import _library  # noqa: F401  (the schemas)
+from ._backend import resolve_kernel_backend
 from ._validate import check_same_device, check_tensor
 from .reference import cell_height_span as _reference
 
 __all__ = ["cell_height_span"]
-
-_CHOICES = ("reference", "cpu")
-
-
-def _kernel_available(backend: str) -> str | None:
-    return _build.kernel_unavailable_reason("cell_height_span", backend)
 
 
 def cell_height_span(xyz: torch.Tensor, mask: torch.Tensor, cell: float, extent: float, *,
@@ -63,9 +57,7 @@ def cell_height_span(xyz: torch.Tensor, mask: torch.Tensor, cell: float, extent:
     if G < 1:
         raise ValueError(f"the grid of 2 * extent / cell = {2 * extent / cell:g} cells has no cell")
     device = check_same_device(xyz=xyz, mask=mask)
-    if backend is None and torch.compiler.is_compiling():  # traced code: the reference
-        backend = "reference"
-    chosen = resolve_backend("cell_height_span", backend, device, _kernel_available, _CHOICES)
+    chosen = resolve_kernel_backend("cell_height_span", backend, device)
     with torch.no_grad():
         if chosen == "reference":
             return _reference.cell_height_span(xyz, mask, float(cell), float(extent))

@@ -23,18 +23,12 @@ import math
 
 import torch
 
-from . import _build, _library  # noqa: F401
-from ._backend import resolve_backend
+from . import _library  # noqa: F401  (the schemas)
+from ._backend import resolve_kernel_backend
 from ._validate import check_same_device, check_tensor
 from .reference import ground_cells as _reference
 
 __all__ = ["cell_lowest_z", "cell_plane_sums"]
-
-_CHOICES = ("reference", "cpu")
-
-
-def _kernel_available(op: str):
-    return lambda backend: _build.kernel_unavailable_reason(op, backend)
 
 
 def _grid(cell: float, r_min: float, r_max: float) -> int:
@@ -53,12 +47,6 @@ def _check_points(xyz: torch.Tensor, mask: torch.Tensor) -> None:
     check_tensor("mask", mask, shape="(B, N)", ndim=2, dtypes=(torch.bool,))
     if mask.shape != xyz.shape[:2]:
         raise ValueError(f"mask must have shape {tuple(xyz.shape[:2])} (B, N) of xyz, got {tuple(mask.shape)}")
-
-
-def _backend(op: str, backend: str | None, device: torch.device) -> str:
-    if backend is None and torch.compiler.is_compiling():  # traced code: the reference
-        backend = "reference"
-    return resolve_backend(op, backend, device, _kernel_available(op), _CHOICES)
 
 
 def cell_lowest_z(xyz: torch.Tensor, mask: torch.Tensor, *, cell: float, r_min: float, r_max: float,
@@ -83,7 +71,7 @@ def cell_lowest_z(xyz: torch.Tensor, mask: torch.Tensor, *, cell: float, r_min: 
     _check_points(xyz, mask)
     G = _grid(cell, r_min, r_max)
     device = check_same_device(xyz=xyz, mask=mask)
-    chosen = _backend("cell_lowest_z", backend, device)
+    chosen = resolve_kernel_backend("cell_lowest_z", backend, device)
     with torch.no_grad():
         if chosen == "reference":
             return _reference.cell_lowest_z(xyz, mask, float(cell), float(r_min), float(r_max), G)
@@ -120,7 +108,7 @@ def cell_plane_sums(xyz: torch.Tensor, mask: torch.Tensor, coef: torch.Tensor, *
         raise ValueError(f"band must be a positive number, got {band!r}")
     G = _grid(cell, r_min, r_max)
     device = check_same_device(xyz=xyz, mask=mask, coef=coef)
-    chosen = _backend("cell_plane_sums", backend, device)
+    chosen = resolve_kernel_backend("cell_plane_sums", backend, device)
     with torch.no_grad():
         if chosen == "reference":
             return _reference.cell_plane_sums(xyz, mask, coef, float(cell), float(r_min), float(r_max), G, float(band))

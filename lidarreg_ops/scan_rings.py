@@ -15,18 +15,12 @@ from __future__ import annotations
 
 import torch
 
-from . import _build, _library  # noqa: F401
-from ._backend import resolve_backend
+from . import _library  # noqa: F401  (the schemas)
+from ._backend import resolve_kernel_backend
 from ._validate import check_same_device, check_tensor
 from .reference import scan_rings as _reference
 
 __all__ = ["scan_rings"]
-
-_CHOICES = ("reference", "cpu")
-
-
-def _kernel_available(backend: str) -> str | None:
-    return _build.kernel_unavailable_reason("scan_rings", backend)
 
 
 def scan_rings(az: torch.Tensor, elev: torch.Tensor, *, max_jump: float, reach: int = 4,
@@ -68,9 +62,7 @@ def scan_rings(az: torch.Tensor, elev: torch.Tensor, *, max_jump: float, reach: 
     if isinstance(reach, bool) or not isinstance(reach, int) or reach < 0:
         raise ValueError(f"reach must be an int >= 0, got {reach!r}")
     device = check_same_device(az=az, elev=elev)
-    if backend is None and torch.compiler.is_compiling():  # traced code: the reference
-        backend = "reference"
-    chosen = resolve_backend("scan_rings", backend, device, _kernel_available, _CHOICES)
+    chosen = resolve_kernel_backend("scan_rings", backend, device)
     with torch.no_grad():
         if chosen == "reference":
             return _reference.scan_rings(az, elev, float(max_jump), int(reach))

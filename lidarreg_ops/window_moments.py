@@ -15,18 +15,12 @@ from __future__ import annotations
 
 import torch
 
-from . import _build, _library  # noqa: F401
-from ._backend import resolve_backend
+from . import _library  # noqa: F401  (the schemas)
+from ._backend import resolve_kernel_backend
 from ._validate import check_same_device, check_tensor
 from .reference import window_moments as _reference
 
 __all__ = ["window_moments"]
-
-_CHOICES = ("reference", "cpu")
-
-
-def _kernel_available(backend: str) -> str | None:
-    return _build.kernel_unavailable_reason("window_moments", backend)
 
 
 def _pair(value, name: str, minimum: int) -> tuple[int, int]:
@@ -96,9 +90,7 @@ def window_moments(
     block, window = _pair(block, "block", 1), _pair(window, "window", 1)
     dilation, offset = _pair(dilation, "dilation", 1), _pair(offset, "offset", 0)
     device = check_same_device(image=image, mask=mask, centres=centres)
-    if backend is None and torch.compiler.is_compiling():  # traced code: the reference
-        backend = "reference"
-    chosen = resolve_backend("window_moments", backend, device, _kernel_available, _CHOICES)
+    chosen = resolve_kernel_backend("window_moments", backend, device)
     with torch.no_grad():
         if chosen == "reference":
             return _reference.window_moments(image, mask, centres, float(radius), block, window, dilation, offset,

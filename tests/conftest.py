@@ -39,6 +39,12 @@ def compiled_backends() -> list[str]:
     return out
 
 
+def needs_cpu_kernels() -> None:
+    """Skip the calling test where the C++ kernels are not built."""
+    if "cpu" not in compiled_backends():
+        pytest.skip("the C++ kernels are not built here")
+
+
 def device_of(backend: str) -> torch.device:
     return torch.device("cuda" if backend == "cuda" else "cpu")
 

@@ -12,12 +12,7 @@ import torch
 from lidarreg_ops import cell_height_span
 from lidarreg_ops.reference import cell_height_span as reference
 
-from .conftest import compiled_backends, kitti_scan
-
-
-def _needs_kernel():
-    if "cpu" not in compiled_backends():
-        pytest.skip("the C++ kernels are not built here")
+from .conftest import compiled_backends, kitti_scan, needs_cpu_kernels
 
 
 def _cloud(B, N, spread, seed):
@@ -40,7 +35,7 @@ def _cloud(B, N, spread, seed):
     (1, 1000, 5.0, 0.3, 5.0),      # a cell that does not divide the extent
 ])
 def test_kernel_matches_reference_bit_for_bit(B, N, spread, cell, extent):
-    _needs_kernel()
+    needs_cpu_kernels()
     xyz, mask = _cloud(B, N, spread, seed=N + B)
     got = cell_height_span(xyz, mask, cell, extent, backend="cpu")
     want = reference.cell_height_span(xyz, mask, cell, extent)
@@ -65,7 +60,7 @@ def test_hand_cells():
 
 
 def test_real_kitti_structure_maps():
-    _needs_kernel()
+    needs_cpu_kernels()
     from lidarreg.layers.bev_search import bev_structure_map
 
     scans = torch.stack([torch.from_numpy(kitti_scan(f)[:120000, :3]) for f in (0, 5)])

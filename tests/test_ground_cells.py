@@ -12,12 +12,7 @@ import torch
 from lidarreg_ops import cell_lowest_z, cell_plane_sums
 from lidarreg_ops.reference import ground_cells as reference
 
-from .conftest import compiled_backends, kitti_scan
-
-
-def _needs_kernel():
-    if "cpu" not in compiled_backends():
-        pytest.skip("the C++ kernels are not built here")
+from .conftest import compiled_backends, kitti_scan, needs_cpu_kernels
 
 
 def _cloud(B, N, spread, seed):
@@ -45,7 +40,7 @@ CASES = [
 
 @pytest.mark.parametrize("B,N,spread,cell,r_min,r_max", CASES)
 def test_kernels_match_the_references_bit_for_bit(B, N, spread, cell, r_min, r_max):
-    _needs_kernel()
+    needs_cpu_kernels()
     xyz, mask = _cloud(B, N, spread, seed=N + B)
     ring = dict(cell=cell, r_min=r_min, r_max=r_max)
     G = int(math.ceil(2 * r_max / cell))
@@ -83,7 +78,7 @@ def test_hand_cells():
 
 
 def test_real_kitti_scans_and_their_ground():
-    _needs_kernel()
+    needs_cpu_kernels()
     from lidarreg.layers.ground import ground_plane
 
     scans = torch.stack([torch.from_numpy(kitti_scan(f)[:120000, :3]) for f in (0, 5)])

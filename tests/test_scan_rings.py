@@ -12,14 +12,9 @@ import torch
 from lidarreg_ops import scan_rings
 from lidarreg_ops.reference import scan_rings as reference
 
-from .conftest import compiled_backends, kitti_scan
+from .conftest import kitti_scan, needs_cpu_kernels
 
 MAX_JUMP = math.radians(5.0)
-
-
-def _needs_kernel():
-    if "cpu" not in compiled_backends():
-        pytest.skip("the C++ kernels are not built here")
 
 
 def _both(az, elev, reach=4):
@@ -51,7 +46,7 @@ def _synthetic(lasers, per_laser, sign, seed, drop=0.0):
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 @pytest.mark.parametrize("drop", [0.0, 0.3])
 def test_synthetic_scans_bit_for_bit_and_their_lasers(sign, drop):
-    _needs_kernel()
+    needs_cpu_kernels()
     az, elev = _synthetic(16, 500, sign, seed=int(10 * drop) + (sign > 0), drop=drop)
     ring, stats = _both(az, elev)
     assert int(stats[1]) == 16 and int(stats[0]) <= 2  # (a run of dropped points can pass 5 degrees)
@@ -61,7 +56,7 @@ def test_synthetic_scans_bit_for_bit_and_their_lasers(sign, drop):
 
 
 def test_real_kitti_scans_bit_for_bit():
-    _needs_kernel()
+    needs_cpu_kernels()
     from lidarreg.layers.projection import _scan_angles
 
     for frame in (0, 3, 5):
@@ -74,7 +69,7 @@ def test_real_kitti_scans_bit_for_bit():
 
 @pytest.mark.parametrize("reach", [0, 1, 4])
 def test_shuffled_points_jump_and_any_reach_agrees(reach):
-    _needs_kernel()
+    needs_cpu_kernels()
     az, elev = _synthetic(8, 300, 1.0, seed=7)
     perm = torch.randperm(az.numel(), generator=torch.Generator().manual_seed(1))
     ring, stats = _both(az[perm], elev[perm], reach=reach)

@@ -76,9 +76,9 @@ def ground_plane(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, r_min: float =
                          f"r_min={r_min}, r_max={r_max}")
     B = xyz.shape[0]
     p = xyz.detach().float()
-    G = int(math.ceil(2 * r_max / cell))  # the ops' grid
     ring = dict(cell=cell, r_min=r_min, r_max=r_max)
     z = cell_lowest_z(p, mask, **ring)  # (B, G * G) the lowest point of every cell of the ring
+    G = math.isqrt(z.shape[1])
     has = torch.isfinite(z)
     axis = (torch.arange(G, device=p.device, dtype=torch.float32) + 0.5) * cell - r_max
     x = axis[:, None].expand(G, G).reshape(-1)[None].expand(B, -1)
