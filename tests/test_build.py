@@ -66,7 +66,7 @@ def test_ahead_of_time_build_is_used_by_a_later_process(tmp_path):
                          env={**os.environ, "LIDARREG_OPS_CACHE": str(tmp_path)}, cwd=ROOT, timeout=600)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "cpu: ok" in res.stdout
-    assert len(list(tmp_path.rglob("lidarreg_ops_cpu.so"))) == 1
+    assert len(list(tmp_path.rglob("lidarreg_ops_cpu_native.so"))) == 1
     check = run_python(
         """
         import json, torch, lidarreg_ops as L
@@ -76,6 +76,49 @@ def test_ahead_of_time_build_is_used_by_a_later_process(tmp_path):
         LIDARREG_OPS_CACHE=tmp_path, LIDARREG_OPS_NO_BUILD=1,
     )
     assert json.loads(check.stdout.strip().splitlines()[-1]) == [None, True], check.stderr
+    # that build was the one for this CPU: a portable process finds none and does not build
+    portable = run_python(
+        """
+        import json, lidarreg_ops as L
+        from lidarreg_ops import _build
+        print(json.dumps(_build.ensure_loaded("cpu")))
+        """,
+        LIDARREG_OPS_CACHE=tmp_path, LIDARREG_OPS_NO_BUILD=1, LIDARREG_OPS_PORTABLE=1,
+    )
+    assert "LIDARREG_OPS_NO_BUILD" in json.loads(portable.stdout.strip().splitlines()[-1]), portable.stderr
+
+
+def test_cpu_kernels_are_built_for_this_cpu_unless_portable(monkeypatch):
+    # the native build has flags and a cache key of its own, and the key follows the CPU
+    assert "-march=native" in _build._cflags("cpu", native=True)
+    assert "-march=native" not in _build._cflags("cpu", native=False)
+    assert "-march=native" not in _build._cflags("cuda", native=True)
+    native, portable = _build._build_dir("cpu", native=True), _build._build_dir("cpu", native=False)
+    assert native != portable and native.parent == portable.parent
+    assert _build._cpu_identity() == _build._cpu_identity() != ""
+    monkeypatch.setattr(_build, "_cpu_identity", lambda: "another CPU")
+    assert _build._build_dir("cpu", native=True) != native
+    assert _build._build_dir("cpu", native=False) == portable
+
+
+@pytest.mark.slow
+def test_a_compiler_without_native_flags_gets_the_portable_build(tmp_path):
+    # a compiler that rejects -march=native: the portable build loads, and the failure is
+    # remembered (a later process does not try again)
+    cxx = tmp_path / "cxx"
+    cxx.write_text('#!/bin/sh\nfor a in "$@"; do [ "$a" = "-march=native" ] && exit 1; done\nexec c++ "$@"\n')
+    cxx.chmod(0o755)
+    code = """
+        import json, lidarreg_ops as L
+        from lidarreg_ops import _build
+        print(json.dumps([_build.ensure_loaded("cpu"), _build.extension_status()["cpu_build"]]))
+    """
+    cache = tmp_path / "cache"
+    res = run_python(code, LIDARREG_OPS_CACHE=cache, CXX=cxx)
+    assert json.loads(res.stdout.strip().splitlines()[-1]) == [None, "portable"], res.stderr
+    assert len(list(cache.rglob("native-build-failed"))) == 1
+    again = run_python(code, LIDARREG_OPS_CACHE=cache, CXX="/bin/false")  # nothing is compiled again
+    assert json.loads(again.stdout.strip().splitlines()[-1]) == [None, "portable"], again.stderr
 
 
 def test_unavailable_backend_is_a_clear_error():
