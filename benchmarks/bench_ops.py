@@ -9,7 +9,8 @@ the reference and the peak memory of one call:
 * finest cost volume: ref 16 x 224 (the level-0 points of frame 0), 3584 query points
   (frame 1's level-0 points projected into it), kernel 11 x 41, k = 6, no distance limit.
 
-Also: ``range_scatter`` (the projection's scatter), ``shift_overlap`` (the BEV search's
+Also: ``neighbour_mlp_max`` (the patch embedding's MLP and max over those 32 neighbours of
+scan 0's stride-grid centres), ``range_scatter`` (the projection's scatter), ``shift_overlap`` (the BEV search's
 correlation: scan 0's structure map rotated by 240 yaws against scan 5's, shifts of up to 16
 cells), ``slot_max`` (the finest set upconv's pooling, forward and backward, against
 ``torch.max``), ``cell_height_span`` (a structure map of scans 0 and 5), ``cell_lowest_z`` and
@@ -124,6 +125,28 @@ def main() -> int:
         same = all(torch.equal(outs[b][0], outs["reference"][0]) and torch.equal(outs[b][1], outs["reference"][1])
                    for b in outs)
         results[-1]["identical"] = same
+
+    # neighbour_mlp_max: the patch embedding's MLP (3 -> 8 -> 8 -> 16) and max over the 32 neighbours
+    # window_select_k picks for the 16 x 224 centres of scan 0 (the first case above)
+    emb = next(cases(torch.device("cpu")))[1]
+    nidx = lidarreg_ops.window_select_k(**emb)[0]
+    npts = emb["ref"].reshape(1, -1, 3).to(device)
+    ncen = emb["query"].reshape(1, -1, 3).to(device)
+    nidx = nidx.reshape(1, ncen.shape[1], -1).to(device)
+    gen = torch.Generator().manual_seed(0)
+    widths = (3, 8, 8, 16)
+    nw = [(torch.randn(o, i, generator=gen) / i ** 0.5).to(device) for i, o in zip(widths[:-1], widths[1:])]
+    nb = [(0.1 * torch.randn(o, generator=gen)).to(device) for o in widths[1:]]
+    base, outs = None, {}
+    for be in [b for b in backends if b in ("reference", "cpu")]:
+        fn = lambda be=be: lidarreg_ops.neighbour_mlp_max(npts, ncen, nidx, nw, nb, backend=be)  # noqa: E731
+        ms = median_ms(fn, device, repeat=args.repeat)
+        base = ms if be == "reference" else base
+        outs[be] = fn()
+        results.append(dict(op="neighbour_mlp_max", case=f"{ncen.shape[1]} centres x {nidx.shape[2]} neighbours, "
+                            "MLP 3-8-8-16", backend=be, ms=ms, speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
+    # (the reference's products run in MKL's summation order, the kernel's in the inputs' order)
+    results[-1]["max_abs_diff"] = max(float((o - outs["reference"]).abs().max()) for o in outs.values())
 
     # range_scatter on the real scan (what RangeProjection runs)
     pts = torch.from_numpy(kitti_scan(0))
@@ -259,6 +282,8 @@ def main() -> int:
         if "identical" in r:
             print(f"{r['case']}: kernels identical to the reference: {r['identical']}"
                   + (" (counts and rows; the moments to 1e-9)" if r["op"] == "window_moments" else ""))
+        if "max_abs_diff" in r:
+            print(f"{r['case']}: largest difference from the reference: {r['max_abs_diff']:.1e}")
     print("gather_points 'x reference' = time of a plain copy of the output / gather time (1.0 = copy speed)")
     return 0
 
