@@ -169,21 +169,24 @@ def _find_cuda_home() -> str | None:
 def _compile(kind: str, verbose: bool) -> None:
     """Load the extension from the cache, else build it: the C++ kernels for this CPU first
     (unless ``LIDARREG_OPS_PORTABLE``), the portable build if the compiler rejects that."""
+    native_failed = None
     if kind == "cpu" and not _portable():
-        failed = _build_dir(kind, native=True) / "native-build-failed"  # tried before: not again
-        if not failed.exists():
+        marker = _build_dir(kind, native=True) / "native-build-failed"  # tried before: not again
+        if not marker.exists():
             try:
                 _compile_with(kind, verbose, native=True)
                 _flavour[kind] = "native"
                 return
             except Exception as exc:  # noqa: BLE001 - e.g. a compiler without -march=native
-                if os.environ.get("LIDARREG_OPS_NO_BUILD", "") in ("", "0"):
-                    failed.parent.mkdir(parents=True, exist_ok=True)
-                    failed.write_text(f"{type(exc).__name__}: {exc}\n")
+                native_failed = f"{type(exc).__name__}: {exc}\n"
                 if verbose:
                     print(f"lidarreg_ops: the build for this CPU failed ({type(exc).__name__}); building the portable one")
     _compile_with(kind, verbose, native=False)
     _flavour[kind] = "portable"
+    if native_failed is not None and os.environ.get("LIDARREG_OPS_NO_BUILD", "") in ("", "0"):
+        # only the flag failed (the portable build worked): remember it for later processes
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.write_text(native_failed)
 
 
 def _compile_with(kind: str, verbose: bool, native: bool) -> None:

@@ -50,6 +50,8 @@ def test_failed_build_warns_once_and_falls_back(tmp_path):
     assert out["warnings"] == 1, out
     assert "plain-PyTorch reference" in out["message"]
     assert out["same"] and out["scatter"] == [1]
+    # nothing is remembered against the build for this CPU: a working compiler later gets it
+    assert not any(tmp_path.rglob("native-build-failed"))
 
 
 def test_no_build_env_uses_reference_without_compiling(tmp_path):
