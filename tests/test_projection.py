@@ -162,6 +162,33 @@ def test_ring_recovery_on_kitti_is_robust():
         recover_rings(xyz[perm], max_rings=64)
 
 
+def test_unusable_points_of_a_real_scan_change_only_their_own_pixels():
+    # a scan whose every point is usable takes no selection; one with non-finite points and
+    # points at the origin must give the image of the scan without them
+    pts = torch.from_numpy(kitti_scan(0)[:, :3].copy())
+    proj = lidarreg.RangeProjection("hdl64")
+    gen = torch.Generator().manual_seed(3)
+    bad = torch.randperm(pts.shape[0], generator=gen)[:300]
+    broken = pts.clone()
+    broken[bad[:100]] = float("nan")
+    broken[bad[100:200]] = 0.0
+    broken[bad[200:], 2] = float("inf")
+    keep = torch.ones(pts.shape[0], dtype=torch.bool)
+    keep[bad] = False
+    a, b = proj(broken), proj(pts[keep])
+    assert a.row_mode == b.row_mode == "ring"
+    assert torch.equal(a.mask, b.mask) and torch.equal(a.xyz, b.xyz)
+    assert torch.equal(a.row_elevation, b.row_elevation)
+    # the pixels' point indices refer to each cloud's own points
+    kept = keep.nonzero().squeeze(1)
+    assert torch.equal(a.index[a.mask], kept[b.index[b.mask]])
+    s = a.stats[0]
+    assert (s.nonfinite, s.origin) == (200, 100)
+    # and the scan itself: every point usable, the same pixels as when one point is not
+    full, one = proj(pts), proj(torch.cat([pts, torch.full((1, 3), float("nan"))]))
+    assert torch.equal(full.xyz, one.xyz) and torch.equal(full.row_elevation, one.row_elevation)
+
+
 @pytest.mark.real_data
 @pytest.mark.parametrize("frame", range(6))
 def test_ring_rows_keep_more_kitti_points_than_elevation_rows(frame):

@@ -144,13 +144,18 @@ def _rings_from_order(geometry: tuple, max_rings: int | None) -> torch.Tensor:
     """:func:`recover_rings` on the :func:`_scan_angles` of a cloud."""
     x, finite, az, elev = geometry
     usable = finite & ((x[0] != 0) | (x[1] != 0))
-    ring = torch.full((x.shape[1],), -1, dtype=torch.long, device=x.device)
-    sel = usable.nonzero().squeeze(1)  # (one search for the three selections below)
-    if sel.numel() < 2:
-        ring[sel] = 0
-        return ring
-    r, why_laser = _laser_major_rings(az.index_select(0, sel), elev.index_select(0, sel), max_rings)
+    if bool(usable.all()):  # every point usable (a real scan, as a rule): nothing to select
+        sel, az_u, elev_u = None, az, elev
+    else:
+        sel = usable.nonzero().squeeze(1)  # (one search for the selections below)
+        az_u, elev_u = az.index_select(0, sel), elev.index_select(0, sel)
+    if az_u.numel() < 2:
+        return torch.where(usable, 0, -1)
+    r, why_laser = _laser_major_rings(az_u, elev_u, max_rings)
     if r is not None:
+        if sel is None:
+            return r
+        ring = torch.full((x.shape[1],), -1, dtype=torch.long, device=x.device)
         ring[sel] = r
         return ring
     why_firing = "the number of lasers (max_rings) is not known"
@@ -354,9 +359,13 @@ class RangeProjection(nn.Module):
             row_elev = centres
         else:
             code = torch.where((code == _OK) & (ring < 0), _FOV, code).to(torch.int8)
-            ok = (code == _OK).nonzero().squeeze(1)
-            row = torch.full_like(col, -1)
-            row[ok], row_elev = _rank_rings(ring.index_select(0, ok), elev.index_select(0, ok), s.height)
+            ok = code == _OK
+            if bool(ok.all()):  # every point has a pixel: nothing to select
+                row, row_elev = _rank_rings(ring, elev, s.height)
+            else:
+                ok = ok.nonzero().squeeze(1)
+                row = torch.full_like(col, -1)
+                row[ok], row_elev = _rank_rings(ring.index_select(0, ok), elev.index_select(0, ok), s.height)
         return row, col, r2.float(), code, row_elev
 
     def _mode_and_rings(self, clouds: list[torch.Tensor], geometries: list, rings: list) -> tuple[str, list]:
