@@ -171,29 +171,31 @@ def _compile(kind: str, verbose: bool) -> None:
     (unless ``LIDARREG_OPS_PORTABLE``), the portable build if the compiler rejects that."""
     native_failed = None
     if kind == "cpu" and not _portable():
-        marker = _build_dir(kind, native=True) / "native-build-failed"  # tried before: not again
+        native_dir = _build_dir(kind, native=True)
+        marker = native_dir / "native-build-failed"  # tried before: not again
         if not marker.exists():
             try:
-                _compile_with(kind, verbose, native=True)
+                _compile_with(kind, verbose, native_dir, native=True)
                 _flavour[kind] = "native"
                 return
             except Exception as exc:  # noqa: BLE001 - e.g. a compiler without -march=native
                 native_failed = f"{type(exc).__name__}: {exc}\n"
                 if verbose:
                     print(f"lidarreg_ops: the build for this CPU failed ({type(exc).__name__}); building the portable one")
-    _compile_with(kind, verbose, native=False)
-    _flavour[kind] = "portable"
+    _compile_with(kind, verbose, _build_dir(kind), native=False)
+    if kind == "cpu":
+        _flavour[kind] = "portable"
     if native_failed is not None and os.environ.get("LIDARREG_OPS_NO_BUILD", "") in ("", "0"):
         # only the flag failed (the portable build worked): remember it for later processes
         marker.parent.mkdir(parents=True, exist_ok=True)
         marker.write_text(native_failed)
 
 
-def _compile_with(kind: str, verbose: bool, native: bool) -> None:
+def _compile_with(kind: str, verbose: bool, build_dir: Path, native: bool) -> None:
+    """Load or build the extension of ``kind`` in ``build_dir`` (:func:`_build_dir` of ``native``)."""
     spec = _EXTENSIONS[kind]
     # a name of its own: a process that tries both builds loads each under its own name
-    name = spec["name"] + ("_native" if native and kind == "cpu" else "")
-    build_dir = _build_dir(kind, native)
+    name = spec["name"] + ("_native" if native else "")
     build_dir.mkdir(parents=True, exist_ok=True)
     so = build_dir / f"{name}.so"
     if so.exists():

@@ -359,11 +359,11 @@ class RangeProjection(nn.Module):
             row_elev = centres
         else:
             code = torch.where((code == _OK) & (ring < 0), _FOV, code).to(torch.int8)
-            ok = code == _OK
-            if bool(ok.all()):  # every point has a pixel: nothing to select
+            has_pixel = code == _OK
+            if bool(has_pixel.all()):  # every point has a pixel: nothing to select
                 row, row_elev = _rank_rings(ring, elev, s.height)
             else:
-                ok = ok.nonzero().squeeze(1)
+                ok = has_pixel.nonzero().squeeze(1)
                 row = torch.full_like(col, -1)
                 row[ok], row_elev = _rank_rings(ring.index_select(0, ok), elev.index_select(0, ok), s.height)
         return row, col, r2.float(), code, row_elev
