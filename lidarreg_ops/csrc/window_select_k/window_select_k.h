@@ -3,8 +3,11 @@
 // For one query it scans the kh x kw window of the (H, W, 3) xyz image `ref`
 // around pixel (row, col), keeps non-empty pixels (xyz != (0,0,0)) whose squared
 // distance to the query is < r2, and keeps the k smallest under the total order
-// (dist2, flat index). Both backends call this very function, so their results
-// are identical bit for bit (the build disables floating-point contraction).
+// (dist2, flat index). Both backends compute the candidates and their distances with
+// window_candidates (the build disables floating-point contraction); the CUDA kernel
+// selects by insertion, the C++ kernel by a partial selection over a buffer of the
+// candidates. The order is strict, so the k smallest are one sequence: the results are
+// identical bit for bit.
 #pragma once
 
 #include <cstdint>
@@ -25,16 +28,16 @@ LIDARREG_HD int64_t pos_mod(int64_t a, int64_t n) {
   return m < 0 ? m + n : m;
 }
 
-// Scans the window of one query and writes the selection into out_idx[0:k]
-// and out_d2[0:k] (ascending; -1 / 0 padded). Returns the number found.
-template <typename scalar_t>
-LIDARREG_HD int64_t window_select_k_one(
+// Visits the candidates of one query's window: every non-empty pixel of the kh x kw
+// window of `ref` around pixel (row, col) whose squared distance to the query is < r2, in
+// row-major window order, as visit(d2, flat). The one definition of the candidates and of
+// their distances for both selections below.
+template <typename scalar_t, typename Visit>
+LIDARREG_HD void window_candidates(
     const scalar_t* __restrict__ ref,  // (H, W, 3) of this batch element
     int64_t H, int64_t W, int64_t row, int64_t col,
     scalar_t qx, scalar_t qy, scalar_t qz,
-    int64_t kh, int64_t kw, int64_t k, scalar_t r2, bool wrap,
-    int64_t* __restrict__ out_idx, scalar_t* __restrict__ out_d2) {
-  int64_t count = 0;
+    int64_t kh, int64_t kw, scalar_t r2, bool wrap, Visit& visit) {
   const int64_t half_h = kh / 2;
   const int64_t r0 = row - half_h < 0 ? 0 : row - half_h;
   const int64_t r1 = row + half_h > H - 1 ? H - 1 : row + half_h;
@@ -67,27 +70,52 @@ LIDARREG_HD int64_t window_select_k_one(
       scalar_t d2 = dx * dx + dy * dy;
       d2 = d2 + dz * dz;
       if (!(d2 < r2)) continue;  // also rejects NaN
-      if (count == k) {
-        if (!key_less(d2, flat, out_d2[k - 1], out_idx[k - 1])) continue;
-        count = k - 1;  // drop the current worst
-      }
-      // insertion into the sorted prefix
-      int64_t pos = count;
-      while (pos > 0 && key_less(d2, flat, out_d2[pos - 1], out_idx[pos - 1])) {
-        out_d2[pos] = out_d2[pos - 1];
-        out_idx[pos] = out_idx[pos - 1];
-        --pos;
-      }
-      out_d2[pos] = d2;
-      out_idx[pos] = flat;
-      ++count;
+      visit(d2, flat);
     }
   }
-  for (int64_t j = count; j < k; ++j) {
+}
+
+// Keeps the k smallest candidates under (dist2, flat index) in a sorted prefix, by insertion
+// (no buffer: the CUDA kernel's selection).
+template <typename scalar_t>
+struct InsertionTopK {
+  int64_t k;
+  int64_t* __restrict__ idx;
+  scalar_t* __restrict__ d2;
+  int64_t count;
+  LIDARREG_HD void operator()(scalar_t d, int64_t flat) {
+    if (count == k) {
+      if (!key_less(d, flat, d2[k - 1], idx[k - 1])) return;
+      count = k - 1;  // drop the current worst
+    }
+    int64_t pos = count;
+    while (pos > 0 && key_less(d, flat, d2[pos - 1], idx[pos - 1])) {
+      d2[pos] = d2[pos - 1];
+      idx[pos] = idx[pos - 1];
+      --pos;
+    }
+    d2[pos] = d;
+    idx[pos] = flat;
+    ++count;
+  }
+};
+
+// Scans the window of one query and writes the selection into out_idx[0:k]
+// and out_d2[0:k] (ascending; -1 / 0 padded). Returns the number found.
+template <typename scalar_t>
+LIDARREG_HD int64_t window_select_k_one(
+    const scalar_t* __restrict__ ref,  // (H, W, 3) of this batch element
+    int64_t H, int64_t W, int64_t row, int64_t col,
+    scalar_t qx, scalar_t qy, scalar_t qz,
+    int64_t kh, int64_t kw, int64_t k, scalar_t r2, bool wrap,
+    int64_t* __restrict__ out_idx, scalar_t* __restrict__ out_d2) {
+  InsertionTopK<scalar_t> top{k, out_idx, out_d2, 0};
+  window_candidates(ref, H, W, row, col, qx, qy, qz, kh, kw, r2, wrap, top);
+  for (int64_t j = top.count; j < k; ++j) {
     out_idx[j] = -1;
     out_d2[j] = scalar_t(0);
   }
-  return count;
+  return top.count;
 }
 
 }  // namespace lidarreg

@@ -3,12 +3,100 @@
 #include <torch/library.h>
 #include <torch/types.h>
 
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
 #include <tuple>
+#include <utility>
+#include <vector>
 
 #include "window_select_k.h"
 #include "window_select_k_args.h"
 
 namespace lidarreg {
+
+namespace {
+
+// The C++ core: the candidates of window_candidates into a buffer, then the k smallest
+// under the total order (dist2, flat index) by a partial selection, sorted. The order is
+// strict, so this is the selection of window_select_k_one (window_select_k.h) bit for bit;
+// the insertion's data-dependent shifts cost most of its time for k = 32 among the 135
+// candidates of a 9 x 15 window.
+// up to this k the insertion is the faster: it rejects most candidates with one comparison
+constexpr int64_t kInsertionMaxK = 4;
+
+// (dist2, flat) as one unsigned key with the order of key_less: a float dist2 is >= 0 and
+// not NaN here, and the bits of non-negative IEEE floats order as the floats do (+0 only:
+// a sum of squares is never -0); flat < 2^32.
+inline uint64_t pack_key(float d2, int64_t flat) {
+  uint32_t bits;
+  std::memcpy(&bits, &d2, sizeof bits);
+  return (static_cast<uint64_t>(bits) << 32) | static_cast<uint64_t>(flat);
+}
+
+inline float key_dist2(uint64_t key) {
+  const uint32_t bits = static_cast<uint32_t>(key >> 32);
+  float d2;
+  std::memcpy(&d2, &bits, sizeof d2);
+  return d2;
+}
+
+// The C++ core: for k > kInsertionMaxK the candidates of window_candidates go into a buffer
+// and the k smallest under the total order (dist2, flat index) are chosen by a partial
+// selection, then sorted. The order is strict, so this is the selection of
+// window_select_k_one (window_select_k.h) bit for bit; the insertion's data-dependent shifts
+// cost most of its time for k = 32 among the 135 candidates of a 9 x 15 window.
+template <typename scalar_t>
+struct Selector {
+  std::vector<std::pair<scalar_t, int64_t>> cand;
+  void operator()(const scalar_t* __restrict__ ref, int64_t H, int64_t W, int64_t row, int64_t col,
+                  scalar_t qx, scalar_t qy, scalar_t qz, int64_t kh, int64_t kw, int64_t k, scalar_t r2,
+                  bool wrap, int64_t* __restrict__ out_idx, scalar_t* __restrict__ out_d2) {
+    cand.clear();
+    auto push = [this](scalar_t d2, int64_t flat) { cand.emplace_back(d2, flat); };
+    window_candidates(ref, H, W, row, col, qx, qy, qz, kh, kw, r2, wrap, push);
+    const auto less = [](const std::pair<scalar_t, int64_t>& a, const std::pair<scalar_t, int64_t>& b) {
+      return key_less(a.first, a.second, b.first, b.second);
+    };
+    const int64_t n = static_cast<int64_t>(cand.size()), count = std::min(n, k);
+    if (n > k) std::nth_element(cand.begin(), cand.begin() + (k - 1), cand.end(), less);
+    std::sort(cand.begin(), cand.begin() + count, less);
+    for (int64_t j = 0; j < count; ++j) {
+      out_d2[j] = cand[j].first;
+      out_idx[j] = cand[j].second;
+    }
+    for (int64_t j = count; j < k; ++j) {
+      out_idx[j] = -1;
+      out_d2[j] = scalar_t(0);
+    }
+  }
+};
+
+// float: the pairs as packed keys (one integer comparison each)
+template <>
+struct Selector<float> {
+  std::vector<uint64_t> cand;
+  void operator()(const float* __restrict__ ref, int64_t H, int64_t W, int64_t row, int64_t col, float qx,
+                  float qy, float qz, int64_t kh, int64_t kw, int64_t k, float r2, bool wrap,
+                  int64_t* __restrict__ out_idx, float* __restrict__ out_d2) {
+    cand.clear();
+    auto push = [this](float d2, int64_t flat) { cand.push_back(pack_key(d2, flat)); };
+    window_candidates(ref, H, W, row, col, qx, qy, qz, kh, kw, r2, wrap, push);
+    const int64_t n = static_cast<int64_t>(cand.size()), count = std::min(n, k);
+    if (n > k) std::nth_element(cand.begin(), cand.begin() + (k - 1), cand.end());
+    std::sort(cand.begin(), cand.begin() + count);
+    for (int64_t j = 0; j < count; ++j) {
+      out_d2[j] = key_dist2(cand[j]);
+      out_idx[j] = static_cast<int64_t>(cand[j] & 0xffffffffu);
+    }
+    for (int64_t j = count; j < k; ++j) {
+      out_idx[j] = -1;
+      out_d2[j] = 0.0f;
+    }
+  }
+};
+
+}  // namespace
 
 std::tuple<at::Tensor, at::Tensor> window_select_k_cpu(
     const at::Tensor& ref, const at::Tensor& centers, const at::Tensor& query,
@@ -20,6 +108,8 @@ std::tuple<at::Tensor, at::Tensor> window_select_k_cpu(
   const auto cen_c = centers.contiguous();
   const auto q_c = query.contiguous();
   const int64_t B = ref.size(0), H = ref.size(1), W = ref.size(2), Q = centers.size(1);
+  TORCH_CHECK(H * W < (int64_t(1) << 32), "window_select_k_cpu: images of 2^32 pixels or more are not supported, got ",
+              H, " x ", W);
   auto idx = at::empty({B, Q, k}, centers.options());
   auto d2 = at::empty({B, Q, k}, ref.options());
   if (B * Q == 0) return {idx, d2};
@@ -32,12 +122,17 @@ std::tuple<at::Tensor, at::Tensor> window_select_k_cpu(
     const scalar_t r2 = static_cast<scalar_t>(max_dist2);
     // one grain = a few dozen queries; windows are large, so work per query is high
     at::parallel_for(0, B * Q, 16, [&](int64_t begin, int64_t end) {
+      Selector<scalar_t> select;  // one buffer per chunk of queries
+      select.cand.reserve(static_cast<size_t>(kh * std::min(kw, W)));
       for (int64_t i = begin; i < end; ++i) {
         const int64_t b = i / Q;
-        window_select_k_one<scalar_t>(
-            ref_p + b * H * W * 3, H, W, cen_p[2 * i], cen_p[2 * i + 1],
-            q_p[3 * i], q_p[3 * i + 1], q_p[3 * i + 2], kh, kw, k, r2, wrap,
-            idx_p + i * k, d2_p + i * k);
+        const scalar_t* ref_b = ref_p + b * H * W * 3;
+        if (k <= kInsertionMaxK)
+          window_select_k_one<scalar_t>(ref_b, H, W, cen_p[2 * i], cen_p[2 * i + 1], q_p[3 * i], q_p[3 * i + 1],
+                                        q_p[3 * i + 2], kh, kw, k, r2, wrap, idx_p + i * k, d2_p + i * k);
+        else
+          select(ref_b, H, W, cen_p[2 * i], cen_p[2 * i + 1], q_p[3 * i], q_p[3 * i + 1], q_p[3 * i + 2], kh, kw,
+                 k, r2, wrap, idx_p + i * k, d2_p + i * k);
       }
     });
   });
