@@ -17,81 +17,65 @@ namespace lidarreg {
 
 namespace {
 
-// The C++ core: the candidates of window_candidates into a buffer, then the k smallest
-// under the total order (dist2, flat index) by a partial selection, sorted. The order is
-// strict, so this is the selection of window_select_k_one (window_select_k.h) bit for bit;
-// the insertion's data-dependent shifts cost most of its time for k = 32 among the 135
-// candidates of a 9 x 15 window.
 // up to this k the insertion is the faster: it rejects most candidates with one comparison
 constexpr int64_t kInsertionMaxK = 4;
 
-// (dist2, flat) as one unsigned key with the order of key_less: a float dist2 is >= 0 and
-// not NaN here, and the bits of non-negative IEEE floats order as the floats do (+0 only:
-// a sum of squares is never -0); flat < 2^32.
-inline uint64_t pack_key(float d2, int64_t flat) {
-  uint32_t bits;
-  std::memcpy(&bits, &d2, sizeof bits);
-  return (static_cast<uint64_t>(bits) << 32) | static_cast<uint64_t>(flat);
-}
+// The candidates' keys, ordered as key_less orders (dist2, flat): the pair itself, and for
+// float one unsigned integer, the bits of dist2 then flat (a float dist2 is >= 0 and not NaN
+// here, the bits of non-negative IEEE floats order as the floats do, +0 only: a sum of
+// squares is never -0; flat < 2^32), compared in one instruction.
+template <typename scalar_t>
+struct Keys {
+  using key_t = std::pair<scalar_t, int64_t>;
+  static key_t pack(scalar_t d2, int64_t flat) { return {d2, flat}; }
+  static scalar_t dist2(const key_t& key) { return key.first; }
+  static int64_t index(const key_t& key) { return key.second; }
+  static bool less(const key_t& a, const key_t& b) { return key_less(a.first, a.second, b.first, b.second); }
+};
 
-inline float key_dist2(uint64_t key) {
-  const uint32_t bits = static_cast<uint32_t>(key >> 32);
-  float d2;
-  std::memcpy(&d2, &bits, sizeof d2);
-  return d2;
-}
+template <>
+struct Keys<float> {
+  using key_t = uint64_t;
+  static key_t pack(float d2, int64_t flat) {
+    uint32_t bits;
+    std::memcpy(&bits, &d2, sizeof bits);
+    return (static_cast<uint64_t>(bits) << 32) | static_cast<uint64_t>(flat);
+  }
+  static float dist2(key_t key) {
+    const uint32_t bits = static_cast<uint32_t>(key >> 32);
+    float d2;
+    std::memcpy(&d2, &bits, sizeof d2);
+    return d2;
+  }
+  static int64_t index(key_t key) { return static_cast<int64_t>(key & 0xffffffffu); }
+  static bool less(key_t a, key_t b) { return a < b; }
+};
 
-// The C++ core: for k > kInsertionMaxK the candidates of window_candidates go into a buffer
+// The C++ core for k > kInsertionMaxK: the candidates of window_candidates go into a buffer
 // and the k smallest under the total order (dist2, flat index) are chosen by a partial
 // selection, then sorted. The order is strict, so this is the selection of
 // window_select_k_one (window_select_k.h) bit for bit; the insertion's data-dependent shifts
 // cost most of its time for k = 32 among the 135 candidates of a 9 x 15 window.
 template <typename scalar_t>
 struct Selector {
-  std::vector<std::pair<scalar_t, int64_t>> cand;
+  using K = Keys<scalar_t>;
+  std::vector<typename K::key_t> cand;
   void operator()(const scalar_t* __restrict__ ref, int64_t H, int64_t W, int64_t row, int64_t col,
                   scalar_t qx, scalar_t qy, scalar_t qz, int64_t kh, int64_t kw, int64_t k, scalar_t r2,
                   bool wrap, int64_t* __restrict__ out_idx, scalar_t* __restrict__ out_d2) {
     cand.clear();
-    auto push = [this](scalar_t d2, int64_t flat) { cand.emplace_back(d2, flat); };
+    auto push = [this](scalar_t d2, int64_t flat) { cand.push_back(K::pack(d2, flat)); };
     window_candidates(ref, H, W, row, col, qx, qy, qz, kh, kw, r2, wrap, push);
-    const auto less = [](const std::pair<scalar_t, int64_t>& a, const std::pair<scalar_t, int64_t>& b) {
-      return key_less(a.first, a.second, b.first, b.second);
-    };
     const int64_t n = static_cast<int64_t>(cand.size()), count = std::min(n, k);
-    if (n > k) std::nth_element(cand.begin(), cand.begin() + (k - 1), cand.end(), less);
-    std::sort(cand.begin(), cand.begin() + count, less);
+    if (n > k) std::nth_element(cand.begin(), cand.begin() + (k - 1), cand.end(), K::less);
+    std::sort(cand.begin(), cand.begin() + count, K::less);
     for (int64_t j = 0; j < count; ++j) {
-      out_d2[j] = cand[j].first;
-      out_idx[j] = cand[j].second;
+      out_d2[j] = K::dist2(cand[j]);
+      out_idx[j] = K::index(cand[j]);
     }
     for (int64_t j = count; j < k; ++j) {
       out_idx[j] = -1;
       out_d2[j] = scalar_t(0);
-    }
-  }
-};
-
-// float: the pairs as packed keys (one integer comparison each)
-template <>
-struct Selector<float> {
-  std::vector<uint64_t> cand;
-  void operator()(const float* __restrict__ ref, int64_t H, int64_t W, int64_t row, int64_t col, float qx,
-                  float qy, float qz, int64_t kh, int64_t kw, int64_t k, float r2, bool wrap,
-                  int64_t* __restrict__ out_idx, float* __restrict__ out_d2) {
-    cand.clear();
-    auto push = [this](float d2, int64_t flat) { cand.push_back(pack_key(d2, flat)); };
-    window_candidates(ref, H, W, row, col, qx, qy, qz, kh, kw, r2, wrap, push);
-    const int64_t n = static_cast<int64_t>(cand.size()), count = std::min(n, k);
-    if (n > k) std::nth_element(cand.begin(), cand.begin() + (k - 1), cand.end());
-    std::sort(cand.begin(), cand.begin() + count);
-    for (int64_t j = 0; j < count; ++j) {
-      out_d2[j] = key_dist2(cand[j]);
-      out_idx[j] = static_cast<int64_t>(cand[j] & 0xffffffffu);
-    }
-    for (int64_t j = count; j < k; ++j) {
-      out_idx[j] = -1;
-      out_d2[j] = 0.0f;
     }
   }
 };
