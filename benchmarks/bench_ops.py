@@ -12,7 +12,7 @@ the reference and the peak memory of one call:
 Also: ``neighbour_mlp_max`` (the patch embedding's MLP and max over those 32 neighbours of
 scan 0's stride-grid centres), ``range_scatter`` (the projection's scatter), ``shift_overlap`` (the BEV search's
 correlation: scan 0's structure map rotated by 240 yaws against scan 5's, shifts of up to 16
-cells), ``slot_max`` (the finest set upconv's pooling, forward and backward, against
+cells), ``rotate_cells`` (scan 0's structure map turned by those 240 yaws), ``slot_max`` (the finest set upconv's pooling, forward and backward, against
 ``torch.max``), ``cell_height_span`` (a structure map of scans 0 and 5), ``cell_lowest_z`` and
 ``cell_plane_sums`` (the ground plane's passes over scans 0 and 5), ``scan_rings`` (the lasers of
 scan 0 from its point order), ``window_moments`` (the refiner's plane fits of scan 0's level-0 and level-1
@@ -172,6 +172,21 @@ def main() -> int:
         outs[be] = fn()
         results.append(dict(op="shift_overlap", case=f"80x80 maps, 240 yaws, {int(kernels.sum()) // 240} cells, S=16",
                             backend=be, ms=ms, speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
+    results[-1]["identical"] = all(torch.equal(o, outs["reference"]) for o in outs.values())
+
+    # rotate_cells: scan 0's structure map turned by the BEV search's 240 yaws
+    xyz = torch.from_numpy(kitti_scan(0)[:, :3].copy())[None]
+    cells = (lidarreg.layers.bev_search.bev_structure_map(xyz, torch.ones(xyz.shape[:2], dtype=torch.bool)) > 0)
+    psi = torch.arange(240, dtype=torch.float32)[None] * (2 * torch.pi / 240) - torch.pi
+    cells, cos, sin = cells.to(device), psi.cos().to(device), psi.sin().to(device)
+    outs = {}
+    for be in [b for b in backends if b in ("reference", "cpu")]:
+        fn = lambda: lidarreg_ops.rotate_cells(cells, cos, sin, backend=be)  # noqa: E731
+        ms = median_ms(fn, device, repeat=args.repeat)
+        base = ms if be == "reference" else base
+        outs[be] = fn()
+        results.append(dict(op="rotate_cells", case=f"80x80 map, {int(cells.sum())} cells, 240 yaws", backend=be,
+                            ms=ms, speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
     results[-1]["identical"] = all(torch.equal(o, outs["reference"]) for o in outs.values())
 
     # slot_max: the finest set upconv's (13019, 8, 64) neighbourhoods (three slots repeat the

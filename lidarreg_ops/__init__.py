@@ -10,6 +10,7 @@ implementations:
 | ``knn_points``, ``radius_search`` | ``reference.knn`` | none (``"cpu"`` runs scipy's cKDTree) | none (``"cuda"`` runs KeOps) | ``None``, ``"reference"``, ``"cpu"``, ``"cuda"``, ``"keops"`` |
 | ``neighbour_mlp_max`` | ``reference.neighbour_mlp_max`` | C++/OpenMP kernel (forward and backward) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``shift_overlap`` | ``reference.shift_overlap`` | C++/OpenMP kernel (sparse kernels) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
+| ``rotate_cells`` | ``reference.rotate_cells`` | C++/OpenMP kernel | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``slot_max`` | ``reference.slot_max`` | C++/OpenMP kernel (forward and backward) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``cell_height_span`` | ``reference.cell_height_span`` | C++/OpenMP kernel | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``window_moments`` | ``reference.window_moments`` | C++/OpenMP kernel | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
@@ -32,6 +33,7 @@ from .ground_cells import cell_lowest_z, cell_plane_sums
 from .knn import knn_points, radius_search
 from .neighbour_mlp_max import neighbour_mlp_max
 from .range_scatter import range_scatter
+from .rotate_cells import rotate_cells
 from .scan_rings import scan_rings
 from .shift_overlap import shift_overlap
 from .slot_max import slot_max
@@ -54,6 +56,7 @@ __all__ = [
     "neighbour_mlp_max",
     "radius_search",
     "range_scatter",
+    "rotate_cells",
     "scan_rings",
     "shift_overlap",
     "slot_max",

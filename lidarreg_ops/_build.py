@@ -64,6 +64,7 @@ _EXTENSIONS: dict[str, dict] = {
             "range_scatter/range_scatter_cpu.cpp",
             "neighbour_mlp_max/neighbour_mlp_max_cpu.cpp",
             "shift_overlap/shift_overlap_cpu.cpp",
+            "rotate_cells/rotate_cells_cpu.cpp",
             "slot_max/slot_max_cpu.cpp",
             "window_moments/window_moments_cpu.cpp",
             "cell_height_span/cell_height_span_cpu.cpp",

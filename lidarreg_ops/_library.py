@@ -27,6 +27,7 @@ LIB.define(
     "Tensor[] weights, Tensor[] biases) -> Tensor[]"
 )
 LIB.define("shift_overlap(Tensor image, Tensor kernels, int max_shift) -> Tensor")
+LIB.define("rotate_cells(Tensor cells, Tensor cos, Tensor sin, Tensor? centre) -> Tensor")
 LIB.define("slot_max(Tensor x) -> (Tensor, Tensor)")
 LIB.define("cell_height_span(Tensor xyz, Tensor mask, float cell, float extent, int grid) -> Tensor")
 LIB.define(
@@ -74,6 +75,12 @@ def _neighbour_mlp_max_backward_fake(points, centers, idx, arg, grad_out, weight
 def _shift_overlap_fake(image, kernels, max_shift):
     n = 2 * max_shift + 1
     return image.new_empty((kernels.shape[0], kernels.shape[1], n, n), dtype=torch.int32)
+
+
+@torch.library.register_fake("lidarreg::rotate_cells")
+def _rotate_cells_fake(cells, cos, sin, centre):
+    B, G = cells.shape[0], cells.shape[-1]
+    return cells.new_empty((B, cos.shape[1], G, G))
 
 
 @torch.library.register_fake("lidarreg::slot_max")

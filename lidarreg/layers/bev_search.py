@@ -38,7 +38,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from lidarreg_ops import cell_height_span, shift_overlap
+from lidarreg_ops import cell_height_span, rotate_cells, shift_overlap
 
 from ..geometry import matrix_to_quat, quat_mul, quat_to_matrix
 from .checks import check_cloud_pair, check_mask, check_tensor
@@ -106,25 +106,13 @@ def bev_structure_map(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, extent: f
 def rotate_structure_map(smap: Tensor, psi: Tensor, centre: Tensor | None = None) -> Tensor:
     """(B, G, G) structure maps turned about their centre by (B, Y) yaws (radians) -> (B, Y, G, G) bool.
 
-    Nearest-cell resampling of the set cells' centres (a cell lands on the cell its rotated
+    :func:`lidarreg_ops.rotate_cells` of the set cells, with the yaws' cosines and sines in
+    float32. Nearest-cell resampling of the set cells' centres (a cell lands on the cell its rotated
     centre falls in; what falls outside the map is dropped). ``centre``: optional (B, 2) whole
     cells added to every rotated cell's (row, column), a shift of the turned map.
     """
-    B, G = smap.shape[0], smap.shape[-1]
-    Y = psi.shape[1]
-    axis = torch.arange(G, device=smap.device, dtype=torch.float32) + 0.5 - 0.5 * G  # cell centres, in cells
-    b_idx, ii, jj = torch.nonzero(smap > 0, as_tuple=True)
-    x, y = axis[ii], axis[jj]
-    cp, sp = torch.cos(psi[b_idx]), torch.sin(psi[b_idx])  # (P, Y)
-    ri = torch.floor(cp * x[:, None] - sp * y[:, None] + 0.5 * G).long()
-    rj = torch.floor(sp * x[:, None] + cp * y[:, None] + 0.5 * G).long()
-    if centre is not None:
-        ri, rj = ri + centre[b_idx, 0:1], rj + centre[b_idx, 1:2]
-    inside = (ri >= 0) & (ri < G) & (rj >= 0) & (rj < G)
-    k = (b_idx[:, None] * Y + torch.arange(Y, device=smap.device)[None]).expand_as(ri)
-    rotated = torch.zeros(B * Y * G * G + 1, dtype=torch.bool, device=smap.device)  # the last cell takes what falls outside
-    rotated[torch.where(inside, k * G * G + ri * G + rj, B * Y * G * G)] = True
-    return rotated[:-1].view(B, Y, G, G)
+    psi = psi.float()
+    return rotate_cells(smap > 0, torch.cos(psi), torch.sin(psi), centre)
 
 class BEVSearchOutput(NamedTuple):
     """``(q, t, score)``: the searched pose and the best score of each pair."""
