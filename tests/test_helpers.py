@@ -8,7 +8,7 @@ import sys
 import pytest
 import torch
 
-from lidarreg.layers.helpers import make_mlp, masked_softmax
+from lidarreg.layers.helpers import add_thin_linear_, make_mlp, masked_softmax
 
 
 def naive_masked_softmax(logits: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
@@ -84,3 +84,20 @@ def test_thin_linear_is_linear_with_the_same_gradients():
     layer = ThinLinear(10, 6)
     assert isinstance(layer, torch.nn.Linear) and set(layer.state_dict()) == {"weight", "bias"}
     assert make_mlp(10, (4,))[0].__class__ is ThinLinear and make_mlp(64, (4,))[0].__class__ is torch.nn.Linear
+
+
+def test_add_thin_linear_in_place_matches_the_linear_with_and_without_gradients():
+    g = torch.Generator().manual_seed(3)
+    base, x = torch.randn(4, 5, 6, 32, generator=g), torch.randn(4, 5, 6, 3, generator=g)
+    w = torch.randn(32, 3, generator=g)
+    expected = base + torch.nn.functional.linear(x, w)
+    with torch.no_grad():
+        out = base.clone()
+        assert add_thin_linear_(out, x, w) is out  # in place
+        assert torch.allclose(out, expected, atol=1e-6, rtol=1e-6)
+    wg = w.clone().requires_grad_()
+    out = add_thin_linear_(base.clone(), x, wg)
+    out.square().sum().backward()
+    wr = w.clone().requires_grad_()
+    (base + torch.nn.functional.linear(x, wr)).square().sum().backward()
+    assert torch.allclose(wg.grad, wr.grad, atol=1e-4, rtol=1e-5)

@@ -24,7 +24,7 @@ from torch.utils.checkpoint import checkpoint as _checkpoint
 from lidarreg_ops import gather_points, knn_points
 
 from .checks import Size2, check_image, check_image_mask, check_tensor, valid_mask
-from .helpers import SharedMLP, flatten_image, masked_knn, masked_softmax, thin_linear, zero_invalid
+from .helpers import SharedMLP, add_thin_linear_, flatten_image, masked_knn, masked_softmax, zero_invalid
 from .swin import PointSwinBlock, drop_path_rates
 
 __all__ = ["AllToAllGathering", "BATOutput", "BijectiveAssociation", "neighbor_mean_features"]
@@ -291,7 +291,7 @@ class AllToAllGathering(nn.Module):
         s = fs_hat @ ft_hat.transpose(1, 2)  # (B, c, m)  Eq. 9
         nsim = ns @ nt.transpose(1, 2)  # (B, c, m)  neighbour similarity
         pair = torch.stack([dist, nsim, s], dim=-1)  # (B, c, m, 3)
-        h = (src_part.unsqueeze(2) + tgt_part.unsqueeze(1)).add_(thin_linear(pair, w_pair))  # (B, c, m, c1)
+        h = add_thin_linear_(src_part.unsqueeze(2) + tgt_part.unsqueeze(1), pair, w_pair)  # (B, c, m, c1)
         L = self.mlp1.forward_from(self.mlp1[1](h), 2)  # (B, c, m, out)  Eq. 10 (ReLU in place on h)
         logits = self.mlp2(L)
         w = masked_softmax(logits, tgt_mask[:, None, :, None], dim=2)  # all-zero where no valid target
@@ -316,7 +316,7 @@ class AllToAllGathering(nn.Module):
         s = (fs_hat.unsqueeze(2) * gather_points(ft_hat, idx)).sum(-1)  # Eq. 9
         nsim = (ns.unsqueeze(2) * gather_points(nt, idx)).sum(-1)
         pair = torch.stack([dist, nsim, s], dim=-1)  # (B, c, k, 3)
-        h = (src_part.unsqueeze(2) + gather_points(tgt_part, idx)).add_(thin_linear(pair, w_pair))
+        h = add_thin_linear_(src_part.unsqueeze(2) + gather_points(tgt_part, idx), pair, w_pair)
         L = self.mlp1.forward_from(self.mlp1[1](h), 2)  # (B, c, k, out)  Eq. 10 (ReLU in place on h)
         logits = self.mlp2(L)
         w = masked_softmax(logits, (idx >= 0).unsqueeze(-1), dim=2)  # 0 at padding
