@@ -74,22 +74,13 @@ def cases(device: torch.device):
         ref=lvl0, centers=pix[None], query=pts1[None], kernel=(11, 41), k=6, max_dist=None)
 
 
-def rotated_structure_maps(yaws: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Scan 5's BEV structure map (1, 80, 80) and scan 0's rotated by ``yaws`` yaws (1, yaws, 80, 80)."""
+def structure_maps() -> tuple[torch.Tensor, torch.Tensor]:
+    """The (1, 80, 80) bool BEV structure maps of scans 0 and 5."""
     maps = []
     for frame in (0, 5):
         xyz = torch.from_numpy(kitti_scan(frame)[:, :3].copy())[None]
         maps.append(lidarreg.layers.bev_search.bev_structure_map(xyz, torch.ones(xyz.shape[:2], dtype=torch.bool)) > 0)
-    G = maps[0].shape[-1]
-    ii, jj = torch.nonzero(maps[0][0], as_tuple=True)
-    x, y = ii.float() + 0.5 - G / 2, jj.float() + 0.5 - G / 2
-    a = torch.arange(yaws)[:, None] * (2 * torch.pi / yaws)
-    ri = torch.floor(torch.cos(a) * x - torch.sin(a) * y + G / 2).long()
-    rj = torch.floor(torch.sin(a) * x + torch.cos(a) * y + G / 2).long()
-    ok = (ri >= 0) & (ri < G) & (rj >= 0) & (rj < G)
-    kernels = torch.zeros(yaws, G, G, dtype=torch.bool)
-    kernels[torch.arange(yaws)[:, None].expand_as(ri)[ok], ri[ok], rj[ok]] = True
-    return maps[1], kernels[None]
+    return maps[0], maps[1]
 
 
 def main() -> int:
@@ -161,24 +152,10 @@ def main() -> int:
         results.append(dict(op="range_scatter", case=f"{pts.shape[0]} points -> 64x1792", backend=be, ms=ms,
                             speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
 
-    # shift_overlap: the BEV search's 240 rotated structure maps against the target's
-    image, kernels = rotated_structure_maps(240)
-    image, kernels = image.to(device), kernels.to(device)
-    outs = {}
-    for be in [b for b in backends if b in ("reference", "cpu")]:
-        fn = lambda: lidarreg_ops.shift_overlap(image, kernels, 16, backend=be)  # noqa: E731
-        ms = median_ms(fn, device, repeat=args.repeat)
-        base = ms if be == "reference" else base
-        outs[be] = fn()
-        results.append(dict(op="shift_overlap", case=f"80x80 maps, 240 yaws, {int(kernels.sum()) // 240} cells, S=16",
-                            backend=be, ms=ms, speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
-    results[-1]["identical"] = all(torch.equal(o, outs["reference"]) for o in outs.values())
-
-    # rotate_cells: scan 0's structure map turned by the BEV search's 240 yaws
-    xyz = torch.from_numpy(kitti_scan(0)[:, :3].copy())[None]
-    cells = (lidarreg.layers.bev_search.bev_structure_map(xyz, torch.ones(xyz.shape[:2], dtype=torch.bool)) > 0)
-    psi = torch.arange(240, dtype=torch.float32)[None] * (2 * torch.pi / 240) - torch.pi
-    cells, cos, sin = cells.to(device), psi.cos().to(device), psi.sin().to(device)
+    # rotate_cells: scan 0's structure map turned by 240 yaws, as the BEV search turns it
+    cells, image = (m.to(device) for m in structure_maps())
+    psi = torch.arange(240)[None] * (2 * torch.pi / 240)
+    cos, sin = psi.cos().to(device), psi.sin().to(device)
     outs = {}
     for be in [b for b in backends if b in ("reference", "cpu")]:
         fn = lambda: lidarreg_ops.rotate_cells(cells, cos, sin, backend=be)  # noqa: E731
@@ -187,6 +164,18 @@ def main() -> int:
         outs[be] = fn()
         results.append(dict(op="rotate_cells", case=f"80x80 map, {int(cells.sum())} cells, 240 yaws", backend=be,
                             ms=ms, speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
+    results[-1]["identical"] = all(torch.equal(o, outs["reference"]) for o in outs.values())
+
+    # shift_overlap: those 240 turned maps against scan 5's
+    kernels = outs["reference"]
+    outs = {}
+    for be in [b for b in backends if b in ("reference", "cpu")]:
+        fn = lambda: lidarreg_ops.shift_overlap(image, kernels, 16, backend=be)  # noqa: E731
+        ms = median_ms(fn, device, repeat=args.repeat)
+        base = ms if be == "reference" else base
+        outs[be] = fn()
+        results.append(dict(op="shift_overlap", case=f"80x80 maps, 240 yaws, {int(kernels.sum()) // 240} cells, S=16",
+                            backend=be, ms=ms, speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
     results[-1]["identical"] = all(torch.equal(o, outs["reference"]) for o in outs.values())
 
     # slot_max: the finest set upconv's (13019, 8, 64) neighbourhoods (three slots repeat the

@@ -37,3 +37,15 @@ def test_bad_input():
         gather_points(feats, torch.zeros(3, 1, dtype=torch.long))
     with pytest.raises(TypeError, match="idx must have dtype int64"):
         gather_points(feats, torch.zeros(2, 1, dtype=torch.int32))
+
+
+def test_without_the_range_check_the_same_values_and_the_check_still_guards_by_default():
+    g = torch.Generator().manual_seed(5)
+    for B in (1, 3):  # one batch element takes the indices as rows; more add offsets
+        feats = torch.randn(B, 7, 4, generator=g)
+        idx = torch.randint(-1, 7, (B, 5, 3), generator=g)
+        expected = torch.where((idx >= 0)[..., None], feats[torch.arange(B)[:, None, None], idx.clamp(min=0)], 0.0)
+        assert torch.equal(gather_points(feats, idx), expected)
+        assert torch.equal(gather_points(feats, idx, check_range=False), expected)
+    with pytest.raises(ValueError, match=r"idx values must be in \[-1, 7\)"):
+        gather_points(feats, torch.full((3, 2), 7))

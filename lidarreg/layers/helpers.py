@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lidarreg_ops import knn_points
+from lidarreg_ops import gather_points, knn_points
 
 __all__ = [
     "ValidRows",
@@ -206,16 +206,11 @@ class ValidRows:
 
     @staticmethod
     def gather(table: Tensor, idx: Tensor) -> Tensor:
-        """Rows of a (B, m, C) or (B * m, C) table at (n, k) batch indices -> (n, k, C), 0 at -1.
-
-        :func:`lidarreg_ops.gather_points` without its range check (the indices come from the
-        layers' own neighbour searches): the same values and gradients in a third of its
-        operations (a layer gathers a few times per level).
-        """
-        flat = table.reshape(-1, table.shape[-1])
-        padded = torch.cat([flat, flat.new_zeros(1, flat.shape[-1])])  # the fill row, at index B * m
-        safe = torch.where(idx >= 0, idx, flat.shape[0])
-        return padded.index_select(0, safe.reshape(-1)).view(*idx.shape, flat.shape[-1])
+        """Rows of a (B, m, C) or (B * m, C) table at (n, k) batch indices -> (n, k, C), 0 at -1
+        (:func:`lidarreg_ops.gather_points` without its range check: the indices come from the
+        layers' own neighbour searches)."""
+        flat = table.reshape(1, -1, table.shape[-1])
+        return gather_points(flat, idx.unsqueeze(0), check_range=False).squeeze(0)
 
     def scatter(self, values: Tensor) -> Tensor:
         """(n, C) values of the valid pixels -> (B, h, w, C), exactly 0 elsewhere."""

@@ -75,6 +75,15 @@ LIDARREG_HD void window_candidates(
   }
 }
 
+// Pads a selection of `count` neighbours out to k: index -1, distance 0.
+template <typename scalar_t>
+LIDARREG_HD void pad_selection(int64_t count, int64_t k, int64_t* __restrict__ idx, scalar_t* __restrict__ d2) {
+  for (int64_t j = count; j < k; ++j) {
+    idx[j] = -1;
+    d2[j] = scalar_t(0);
+  }
+}
+
 // Keeps the k smallest candidates under (dist2, flat index) in a sorted prefix, by insertion
 // (no buffer: the CUDA kernel's selection).
 template <typename scalar_t>
@@ -111,10 +120,7 @@ LIDARREG_HD int64_t window_select_k_one(
     int64_t* __restrict__ out_idx, scalar_t* __restrict__ out_d2) {
   InsertionTopK<scalar_t> top{k, out_idx, out_d2, 0};
   window_candidates(ref, H, W, row, col, qx, qy, qz, kh, kw, r2, wrap, top);
-  for (int64_t j = top.count; j < k; ++j) {
-    out_idx[j] = -1;
-    out_d2[j] = scalar_t(0);
-  }
+  pad_selection(top.count, k, out_idx, out_d2);
   return top.count;
 }
 

@@ -73,10 +73,7 @@ struct Selector {
       out_d2[j] = K::dist2(cand[j]);
       out_idx[j] = K::index(cand[j]);
     }
-    for (int64_t j = count; j < k; ++j) {
-      out_idx[j] = -1;
-      out_d2[j] = scalar_t(0);
-    }
+    pad_selection(count, k, out_idx, out_d2);
   }
 };
 
@@ -107,7 +104,7 @@ std::tuple<at::Tensor, at::Tensor> window_select_k_cpu(
     // one grain = a few dozen queries; windows are large, so work per query is high
     at::parallel_for(0, B * Q, 16, [&](int64_t begin, int64_t end) {
       Selector<scalar_t> select;  // one buffer per chunk of queries
-      select.cand.reserve(static_cast<size_t>(kh * std::min(kw, W)));
+      if (k > kInsertionMaxK) select.cand.reserve(static_cast<size_t>(kh * std::min(kw, W)));
       for (int64_t i = begin; i < end; ++i) {
         const int64_t b = i / Q;
         const scalar_t* ref_b = ref_p + b * H * W * 3;
