@@ -1,4 +1,4 @@
-"""Speed and realism of the LiDAR simulator (lidarreg.sim).
+"""Speed and realism of the LiDAR simulator (lidarreg.data.sim).
 
 For every sensor asked for: the median time of one scan (ray casting, traffic, shading,
 noise; the blocks of the city are built once and cached, as in a sequence), the points per
@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import lidarreg  # noqa: E402
-from lidarreg.sim import LIDAR_MODELS, Simulator  # noqa: E402
+from lidarreg.data.sim import LIDAR_MODELS, Simulator  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 

@@ -42,9 +42,9 @@ sys.path.insert(0, str(ROOT))
 
 import recipes  # noqa: E402
 from lidarreg.evaluation.baselines import make_baseline  # noqa: E402
-from lidarreg.metrics import registration_errors, summarize  # noqa: E402
+from lidarreg.evaluation.metrics import registration_errors, summarize  # noqa: E402
 from lidarreg.evaluation.ground_truth import refine_ground_truth  # noqa: E402
-from lidarreg.sim import Simulator  # noqa: E402
+from lidarreg.data.sim import Simulator  # noqa: E402
 
 from _common import kitti_scan  # noqa: E402
 

@@ -28,8 +28,8 @@ created it (matched by autograd sequence number). Profiler times carry the profi
 overhead; the notes give their sum beside the unprofiled backward. The process's peak
 resident set (``resource.getrusage``) and its rise over the runs close the report.
 
-Input: ``--batch`` pairs of one simulated drive (``lidarreg.sim``, the model's sensor, 5 frames
-apart), or one pair of scan files (KITTI ``.bin`` or any :func:`lidarreg.io.read_points`
+Input: ``--batch`` pairs of one simulated drive (``lidarreg.data.sim``, the model's sensor, 5 frames
+apart), or one pair of scan files (KITTI ``.bin`` or any :func:`lidarreg.data.io.read_points`
 format) repeated ``--batch`` times, with the identity as ground truth (the loss value does
 not change the timings).
 
@@ -202,7 +202,7 @@ def make_sensor(config: recipes.RegFormerConfig, rows: int | None, cols: int | N
 
 def simulated_batch(sensor: str, batch: int) -> tuple[list[Tensor], list[Tensor], Tensor, str]:
     """``batch`` pairs of one simulated drive, 5 frames apart, 20 frames between pairs."""
-    from lidarreg.sim import SimulatedPairs
+    from lidarreg.data.sim import SimulatedPairs
 
     data = SimulatedPairs(sensor, frame_gap=5, seed=0, length=batch, pairs_per_world=batch, stride=20)
     items = [data[i] for i in range(batch)]
@@ -212,7 +212,7 @@ def simulated_batch(sensor: str, batch: int) -> tuple[list[Tensor], list[Tensor]
 
 def file_batch(paths: Sequence[str], batch: int) -> tuple[list[Tensor], list[Tensor], Tensor, str]:
     """One pair of scan files repeated ``batch`` times; identity as the ground truth."""
-    from lidarreg.io import read_points
+    from lidarreg.data.io import read_points
 
     a, b = (torch.from_numpy(np.ascontiguousarray(read_points(p), dtype=np.float32)) for p in paths)
     T = torch.eye(4).expand(batch, 4, 4).clone()
@@ -494,7 +494,7 @@ def main() -> int:
     size.add_argument("--rows", type=int, default=None, help="image rows (default: the model's sensor)")
     ap.add_argument("--cols", type=int, default=None, help="image columns (default: the model's sensor)")
     ap.add_argument("--pair", nargs=2, metavar=("SOURCE", "TARGET"), default=None,
-                    help="two scan files (KITTI .bin or any lidarreg.io format) instead of simulated scans")
+                    help="two scan files (KITTI .bin or any lidarreg.data.io format) instead of simulated scans")
     ap.add_argument("--detail", action="store_true",
                     help="also split BAT (blocks, gathering) and every refiner level (cost volume, upconvs, MLP, head)")
     ap.add_argument("--markdown", action="store_true", help="caption and notes as markdown, for docs")

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import lidarreg  # noqa: E402
-from lidarreg.sim import Simulator  # noqa: E402
+from lidarreg.data.sim import Simulator  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 OUT = ROOT / "docs" / "img" / "sim_vs_kitti.png"
@@ -90,7 +90,7 @@ def main() -> int:
     canvas = Image.new("RGB", (width, height), (255, 255, 255))
     draw = ImageDraw.Draw(canvas)
     x_real = 2 * pad + b_sim.width
-    draw.text((pad, 4), f"simulated: lidarreg.sim hdl64, seed {args.seed}, frame {args.frame} "
+    draw.text((pad, 4), f"simulated: lidarreg.data.sim hdl64, seed {args.seed}, frame {args.frame} "
               f"({len(sim):,} points)", fill=(0, 0, 0))
     draw.text((x_real, 4), f"real: KITTI {args.kitti}.bin ({len(real):,} points)", fill=(0, 0, 0))
     canvas.paste(b_sim, (pad, title))

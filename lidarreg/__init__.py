@@ -27,9 +27,7 @@ networks):
   presets) are shared by all of them.
 
 Importing ``lidarreg`` is cheap: the names below load their module on first use (so
-``lidarreg --help`` does not import torch). ``lidarreg.io``, ``lidarreg.datasets``,
-``lidarreg.sim``, ``lidarreg.pairs``, ``lidarreg.augment`` and ``lidarreg.metrics`` are
-aliases of their modules in :mod:`lidarreg.data` and :mod:`lidarreg.evaluation`.
+``lidarreg --help`` does not import torch).
 """
 
 from __future__ import annotations
@@ -72,8 +70,7 @@ _EXPORTS: dict[str, str] = {
 
 #: subpackages and modules reachable as attributes (``lidarreg.geometry``), imported on first access
 _SUBMODULES = frozenset({
-    "augment", "backbones", "cli", "data", "datasets", "evaluation", "geometry", "io", "layers", "metrics", "models",
-    "pairs", "sensors", "sim", "testing", "train",
+    "backbones", "cli", "data", "evaluation", "geometry", "layers", "models", "sensors", "testing", "train",
 })
 
 __all__ = [
@@ -120,7 +117,6 @@ __all__ = [
     "geometry",
     "get_sensor",
     "ground_plane",
-    "io",
     "level_rotation",
     "list_associations",
     "list_backbones",

@@ -38,7 +38,7 @@ def real_scans() -> list[tuple[str, np.ndarray, str, np.ndarray | None]]:
     Argoverse 2 sweeps are moved into the up_lidar frame; Argoverse 1 stays in its
     ego frame (no calibration is bundled); the fast_gicp PCD scans are HDL-32E scans.
     """
-    from lidarreg.io import read_points
+    from lidarreg.data.io import read_points
 
     out = []
     for f in range(6):
@@ -77,7 +77,7 @@ def trained_properties(register, scans) -> dict[str, float]:
         yawed by PROPERTY_YAW_DEG about its origin is from that yaw applied to the estimate
         for the original target (the true motion changes exactly so).
     """
-    from lidarreg.metrics import registration_errors
+    from lidarreg.evaluation.metrics import registration_errors
 
     c, s = np.cos(np.radians(PROPERTY_YAW_DEG)), np.sin(np.radians(PROPERTY_YAW_DEG))
     Y = np.eye(4)

@@ -1,4 +1,4 @@
-"""Tests for lidarreg.augment: random source rotation and dropout with a consistent ground truth."""
+"""Tests for lidarreg.data.augment: random source rotation and dropout with a consistent ground truth."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from lidarreg.augment import (
+from lidarreg.data.augment import (
     KITTI_MAX_YAW_DEG,
     NUSCENES_MAX_YAW_DEG,
     augment_pair,

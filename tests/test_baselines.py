@@ -19,7 +19,7 @@ from lidarreg.evaluation.baselines import (
     make_baseline,
     make_refiner,
 )
-from lidarreg.metrics import registration_errors
+from lidarreg.evaluation.metrics import registration_errors
 
 
 def rte(T: np.ndarray, gt: np.ndarray) -> float:
@@ -35,7 +35,7 @@ def rre(T: np.ndarray, gt: np.ndarray) -> float:
 @pytest.fixture(scope="module")
 def far_pair():
     """A simulated VLP-16 pair 10 frames (3.6 m) apart that GICP from the identity misses."""
-    from lidarreg.sim import SimulatedPairs
+    from lidarreg.data.sim import SimulatedPairs
 
     ds = SimulatedPairs("vlp16", frame_gap=10, seed=4, length=3, pairs_per_world=3, stride=8)
     src, tgt, T = ds[2]
@@ -45,7 +45,7 @@ def far_pair():
 @pytest.fixture(scope="module")
 def near_pair():
     """A simulated VLP-16 pair 3 frames apart (both GICP variants converge from the identity)."""
-    from lidarreg.sim import SimulatedPairs
+    from lidarreg.data.sim import SimulatedPairs
 
     src, tgt, T = SimulatedPairs("vlp16", frame_gap=3, seed=2, length=1)[0]
     return src.numpy(), tgt.numpy(), T.numpy().astype(np.float64)
@@ -176,7 +176,7 @@ def test_kiss_icp_is_a_pairwise_method_or_a_clear_import_error(monkeypatch, near
 @pytest.fixture(scope="module")
 def hdl64_pair():
     """A simulated HDL-64 pair 10 frames apart (seed 1000, the demo's drive)."""
-    from lidarreg.sim import Simulator
+    from lidarreg.data.sim import Simulator
 
     frames = Simulator("hdl64", seed=1000).sequence(11)
     (src, Ps), (tgt, Pt) = frames[0], frames[10]

@@ -201,8 +201,8 @@ def test_eval_a_checkpoint(sim_seq, small_checkpoint):
 
 
 def test_eval_hregnet_list_on_a_kitti_root(sim_seq, tmp_path):
-    from lidarreg.datasets import KITTIOdometry
-    from lidarreg.pairs import FrameGap
+    from lidarreg.data.datasets import KITTIOdometry
+    from lidarreg.data.pairs import FrameGap
 
     root = tmp_path / "kitti"
     (root / "sequences").mkdir(parents=True)
@@ -287,7 +287,7 @@ class OffsetNetwork:
     """Stands in for the bundled weights: every pair's ground truth moved by 1 m along x."""
 
     def __init__(self, seq: Path) -> None:
-        from lidarreg.datasets import KITTIOdometry
+        from lidarreg.data.datasets import KITTIOdometry
 
         ds = KITTIOdometry(seq)
         self.poses = ds.poses
@@ -298,7 +298,7 @@ class OffsetNetwork:
         return np.ascontiguousarray(np.asarray(points)[:5, :3], dtype=np.float32).tobytes()
 
     def truth(self, i: int, j: int) -> np.ndarray:
-        from lidarreg.pairs import relative_transform
+        from lidarreg.data.pairs import relative_transform
 
         return relative_transform(self.poses[i], self.poses[j])
 

@@ -239,7 +239,7 @@ def test_confidence_summary_counts():
 @pytest.fixture(scope="module")
 def hdl64_pair():
     """A simulated HDL-64 pair 10 frames apart (seed 1000, the demo's drive) and the truth."""
-    from lidarreg.sim import Simulator
+    from lidarreg.data.sim import Simulator
 
     frames = Simulator("hdl64", seed=1000).sequence(11)
     (src, Ps), (tgt, Pt) = frames[0], frames[10]
@@ -287,7 +287,7 @@ def test_register_json_says_what_it_did_and_warns_when_not_accepted(tmp_path, hd
     from typer.testing import CliRunner
 
     from lidarreg.cli import app
-    from lidarreg.io import write_points
+    from lidarreg.data.io import write_points
 
     src, tgt, _ = hdl64_pair
     a, b, c = tmp_path / "a.bin", tmp_path / "b.bin", tmp_path / "c.bin"
@@ -308,10 +308,10 @@ def test_register_json_says_what_it_did_and_warns_when_not_accepted(tmp_path, hd
 
 
 def test_eval_and_odometry_report_the_confidence(tmp_path, hdl64_pair):
-    from lidarreg.datasets import KITTIOdometry
+    from lidarreg.data.datasets import KITTIOdometry
     from lidarreg.evaluation.harness import evaluate
     from lidarreg.evaluation.odometry import PairwiseOdometry, run_odometry
-    from lidarreg.sim import write_kitti_sequence
+    from lidarreg.data.sim import write_kitti_sequence
 
     src, tgt, gt = hdl64_pair
 

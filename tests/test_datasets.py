@@ -1,4 +1,4 @@
-"""Tests for lidarreg.datasets: pose files, KITTI, nuScenes, Argoverse 2, generic folders."""
+"""Tests for lidarreg.data.datasets: pose files, KITTI, nuScenes, Argoverse 2, generic folders."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from lidarreg.datasets import (
+from lidarreg.data.datasets import (
     Argoverse2,
     GenericFolder,
     KITTIOdometry,
@@ -22,8 +22,8 @@ from lidarreg.datasets import (
     write_kitti_poses,
     write_tum_poses,
 )
-from lidarreg.io import read_points, write_points
-from lidarreg.pairs import Consecutive, FrameGap
+from lidarreg.data.io import read_points, write_points
+from lidarreg.data.pairs import Consecutive, FrameGap
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

@@ -179,7 +179,7 @@ def test_public_module_discovery(tmp_path, monkeypatch):
         "docs_probe_pkg", "docs_probe_pkg.public", "docs_probe_pkg.sub", "docs_probe_pkg.sub.leaf",
     ]
     modules = public_modules()
-    for name in ("lidarreg", "lidarreg.train", "lidarreg.evaluation.plots", "lidarreg.layers.checks", "lidarreg.io",
+    for name in ("lidarreg", "lidarreg.train", "lidarreg.evaluation.plots", "lidarreg.layers.checks", "lidarreg.data.io",
                  "lidarreg_ops.reference.knn", "recipes.registry"):
         assert name in modules
     assert not [m for m in modules if "._" in m or m.endswith("__main__")]
@@ -194,8 +194,8 @@ def test_every_public_module_has_an_api_page(tmp_path):
         "under docs/api/ and the page to the nav of mkdocs.yml): " + ", ".join(missing)
     )
     # the check itself: a page-less module is reported
-    (tmp_path / "page.md").write_text("# x\n\n::: lidarreg.io\n    options:\n      members: false\n")
-    assert set(documented_modules(tmp_path)) == {"lidarreg.io"}
+    (tmp_path / "page.md").write_text("# x\n\n::: lidarreg.data.io\n    options:\n      members: false\n")
+    assert set(documented_modules(tmp_path)) == {"lidarreg.data.io"}
 
 
 @pytest.fixture(scope="module")
@@ -227,8 +227,7 @@ def test_mkdocs_build_strict(built_site: Path):
 def test_api_reference_covers_all_exports(built_site: Path):
     """Every name of the ``__all__`` of every public module is in the API reference.
 
-    A name counts as documented under its module (for an alias module, such as ``lidarreg.io``,
-    also under the module it is), under the module that defines it, or under a package above
+    A name counts as documented under its module, under the module that defines it, or under a package above
     the module that exports the same object (``lidarreg.data.sim.Simulator`` for
     ``lidarreg.data.sim.simulator.Simulator``).
     """
@@ -241,7 +240,6 @@ def test_api_reference_covers_all_exports(built_site: Path):
         parents = [name.rsplit(".", depth)[0] for depth in range(1, name.count(".") + 1)]
         for export in getattr(module, "__all__", ()):
             obj = getattr(module, export)
-            # an alias module (lidarreg.io is lidarreg.data.io): documented under its real name too
             candidates = {f"{name}.{export}", f"{module.__name__}.{export}",
                           f"{getattr(obj, '__module__', name)}.{export}"}
             candidates |= {

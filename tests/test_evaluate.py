@@ -18,7 +18,7 @@ from lidarreg.evaluation.baselines import (
     make_baseline,
     make_refiner,
 )
-from lidarreg.datasets import KITTIOdometry
+from lidarreg.data.datasets import KITTIOdometry
 from lidarreg.evaluation.harness import (
     DataError,
     LearnedMethod,
@@ -29,13 +29,13 @@ from lidarreg.evaluation.harness import (
     parse_protocol,
     sequence_label,
 )
-from lidarreg.pairs import FrameGap, relative_transform
+from lidarreg.data.pairs import FrameGap, relative_transform
 
 
 @pytest.fixture(scope="module")
 def sim_seq(tmp_path_factory) -> Path:
     """25 frames of a VLP-16 drive (what `lidarreg simulate --frames 25 --seed 1 --sensor vlp16` writes)."""
-    from lidarreg.sim import Simulator, write_kitti_sequence
+    from lidarreg.data.sim import Simulator, write_kitti_sequence
 
     out = tmp_path_factory.mktemp("sim") / "seq"
     sim = Simulator("vlp16", seed=1)

@@ -1,4 +1,4 @@
-"""Tests for lidarreg.io: point-file readers and writers."""
+"""Tests for lidarreg.data.io: point-file readers and writers."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lidarreg.io import (
+from lidarreg.data.io import (
     SUPPORTED_EXTENSIONS,
     WRITABLE_EXTENSIONS,
     NonFinitePointsWarning,
@@ -24,8 +24,8 @@ from lidarreg.io import (
     read_points,
     write_points,
 )
-from lidarreg.io._lzf import lzf_compress, lzf_decompress
-from lidarreg.io._read import _READERS
+from lidarreg.data.io._lzf import lzf_compress, lzf_decompress
+from lidarreg.data.io._read import _READERS
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

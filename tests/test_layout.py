@@ -92,7 +92,7 @@ def test_lidarreg_exports_resolve_lazily():
     import lidarreg
 
     # __all__ is a literal (for static analysis: the API reference), and it is the lazy table
-    assert set(lidarreg.__all__) == {*lidarreg._EXPORTS, "__version__", "geometry", "io"}
+    assert set(lidarreg.__all__) == {*lidarreg._EXPORTS, "__version__", "geometry"}
 
     for name in lidarreg.__all__:
         assert getattr(lidarreg, name) is not None, name
@@ -103,19 +103,13 @@ def test_lidarreg_exports_resolve_lazily():
         lidarreg.not_a_name  # noqa: B018
 
 
-def test_old_module_paths_are_the_new_modules():
-    """``lidarreg.io`` & co. are aliases: the same module objects (same classes, same state)."""
-    pairs = {"io": "data.io", "datasets": "data.datasets", "sim": "data.sim", "pairs": "data.pairs",
-             "augment": "data.augment", "metrics": "evaluation.metrics"}
-    for old, new in pairs.items():
-        assert importlib.import_module(f"lidarreg.{old}") is importlib.import_module(f"lidarreg.{new}"), old
-    import lidarreg.sim.world  # noqa: F401  (a submodule through the alias: not a second copy)
-
-    assert sys.modules["lidarreg.sim.world"] is sys.modules["lidarreg.data.sim.world"]
-    from lidarreg.io import read_points
-    from lidarreg.data.io import read_points as read_points_new
-
-    assert read_points is read_points_new
+def test_each_module_has_one_path():
+    """No alias modules: the data and metrics modules live under ``lidarreg.data`` and ``lidarreg.evaluation``."""
+    for old in ("io", "datasets", "sim", "pairs", "augment", "metrics"):
+        with pytest.raises(ModuleNotFoundError):
+            importlib.import_module(f"lidarreg.{old}")
+        with pytest.raises(AttributeError):
+            getattr(importlib.import_module("lidarreg"), old)
 
 
 # ------------------------------------------------------------------------------ start-up

@@ -24,7 +24,7 @@ import torch
 import lidarreg
 import recipes
 from lidarreg.geometry import rre_deg, rte
-from lidarreg.sim import LidarModel, SimulatedPairs
+from lidarreg.data.sim import LidarModel, SimulatedPairs
 
 #: the simulator's beams: 16 lasers evenly over +2 .. -24 degrees (an HDL-64-like field of
 #: view), 256 firings per revolution

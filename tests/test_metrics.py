@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from lidarreg.metrics import (
+from lidarreg.evaluation.metrics import (
     per_sequence_summaries,
     recall_curve,
     registration_errors,

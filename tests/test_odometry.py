@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lidarreg.datasets import write_kitti_poses
+from lidarreg.data.datasets import write_kitti_poses
 from lidarreg.evaluation.odometry import (
     KITTI_LENGTHS,
     PairwiseOdometry,
@@ -207,7 +207,7 @@ def test_absolute_trajectory_error_is_rigid_invariant():
 
 # ---------------------------------------------------------------------------------- frames
 def test_lidar_camera_round_trip():
-    from lidarreg.sim import KITTI_TR
+    from lidarreg.data.sim import KITTI_TR
 
     rng = np.random.default_rng(0)
     P = np.tile(np.eye(4), (5, 1, 1))
@@ -222,7 +222,7 @@ def test_lidar_camera_round_trip():
 # ---------------------------------------------------------------------------------- runner
 @pytest.fixture(scope="module")
 def sim_sequence(tmp_path_factory) -> Path:
-    from lidarreg.sim import Simulator, write_kitti_sequence
+    from lidarreg.data.sim import Simulator, write_kitti_sequence
 
     out = tmp_path_factory.mktemp("sim") / "seq"
     sim = Simulator("vlp16", seed=1)
@@ -232,7 +232,7 @@ def sim_sequence(tmp_path_factory) -> Path:
 
 def test_run_odometry_with_gicp_follows_the_simulated_drive(sim_sequence):
     from lidarreg.evaluation.baselines import make_baseline
-    from lidarreg.datasets import KITTIOdometry
+    from lidarreg.data.datasets import KITTIOdometry
 
     ds = KITTIOdometry(sim_sequence)
     poses, secs = run_odometry(ds, make_baseline("gicp"), total=len(ds))
@@ -272,7 +272,7 @@ def test_pairwise_odometry_chains_and_feeds_the_previous_motion():
 
 def test_kiss_icp_odometry_pipeline(sim_sequence):
     pytest.importorskip("kiss_icp", reason="kiss-icp (an optional extra) is not installed")
-    from lidarreg.datasets import KITTIOdometry
+    from lidarreg.data.datasets import KITTIOdometry
     from lidarreg.evaluation.odometry import KissICPOdometry
 
     ds = KITTIOdometry(sim_sequence)

@@ -1,4 +1,4 @@
-"""Tests for lidarreg.pairs: protocols and the published KITTI pair lists."""
+"""Tests for lidarreg.data.pairs: protocols and the published KITTI pair lists."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from lidarreg.datasets import read_kitti_poses
-from lidarreg.pairs import (
+from lidarreg.data.datasets import read_kitti_poses
+from lidarreg.data.pairs import (
     Consecutive,
     FrameGap,
     MinDistance,

@@ -281,7 +281,7 @@ def test_check_backbone_on_given_images_of_real_scans():
 
     if not kitti_path(1).exists():
         pytest.skip("the KITTI scans of ../shared/data/kitti_hdl64_6frames are missing (beside the project root)")
-    image = lidarreg.RangeProjection("hdl64")([lidarreg.io.read_points(kitti_path(f)) for f in (0, 1)])
+    image = lidarreg.RangeProjection("hdl64")([lidarreg.data.io.read_points(kitti_path(f)) for f in (0, 1)])
     report = check_backbone(PointMLP(4), image=image)
     assert report.image == (2, 64, 1792) and report.levels[3] == (4, 28, 16)
     with pytest.raises(TypeError, match="image must be a lidarreg.RangeImage"):

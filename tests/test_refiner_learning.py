@@ -25,7 +25,7 @@ import lidarreg
 from lidarreg.geometry import compose_qt, rre_deg, rte, se3_from_qt, se3_to_qt
 from lidarreg.layers import PWCPoseRefiner, PyramidLevel, RegistrationLoss
 from lidarreg.layers.cost_volume import CostVolumeOutput
-from lidarreg.sim import LidarModel, SimulatedPairs
+from lidarreg.data.sim import LidarModel, SimulatedPairs
 
 ELEVATIONS = tuple(float(e) for e in np.round(np.linspace(2.0, -24.0, 16), 4))
 LIDAR = LidarModel("refine16", ELEVATIONS, 1024, 80.0)

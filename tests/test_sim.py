@@ -1,4 +1,4 @@
-"""lidarreg.sim: sensor models, the ray caster against a naive one, realism against real KITTI
+"""lidarreg.data.sim: sensor models, the ray caster against a naive one, realism against real KITTI
 scans, GICP on consecutive frames, trajectories, determinism, the KITTI writer, pairs, CLI."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import lidarreg
-from lidarreg.sim import (
+from lidarreg.data.sim import (
     HDL64_ELEVATIONS,
     KITTI_TR,
     LABELS,
@@ -32,7 +32,7 @@ from lidarreg.sim import (
     pose_matrix,
     write_kitti_sequence,
 )
-from lidarreg.sim import world as W
+from lidarreg.data.sim import world as W
 
 from .conftest import DATA, kitti_scan, need_data
 
@@ -363,8 +363,8 @@ def test_same_seed_same_bytes_different_seed_different_scene(tmp_path):
 
 def test_kitti_sequence_reads_back(tmp_path):
     out, scans = _write(tmp_path, "seq", seed=5, frames=4, sensor="hdl32")
-    from lidarreg.datasets import KITTIOdometry, read_kitti_calib
-    from lidarreg.io import read_points
+    from lidarreg.data.datasets import KITTIOdometry, read_kitti_calib
+    from lidarreg.data.io import read_points
 
     calib = read_kitti_calib(out / "calib.txt")
     assert np.allclose(calib["Tr"], KITTI_TR) and calib["P2"].shape == (3, 4)

@@ -211,7 +211,7 @@ def test_step_sampler_splits_and_resumes():
 
 
 def test_parse_protocol():
-    from lidarreg.pairs import Consecutive, FrameGap, MinDistance
+    from lidarreg.data.pairs import Consecutive, FrameGap, MinDistance
 
     p = parse_protocol("frame-gap:10")
     assert isinstance(p, FrameGap) and p.k == 10
@@ -226,7 +226,7 @@ def test_parse_protocol():
 def test_dataset_source_and_pair_cache(tmp_path):
     """A KITTI-format sequence + frame-gap protocol gives the simulator's ground truth; the cache
     returns identical pairs without simulating them again."""
-    from lidarreg.sim import LidarModel, SimulatedPairs, Simulator, write_kitti_sequence
+    from lidarreg.data.sim import LidarModel, SimulatedPairs, Simulator, write_kitti_sequence
 
     sensor = LidarModel("tiny", tuple(TINY_ELEVATIONS), 256, 60.0)
     sim = Simulator(sensor, seed=5)
@@ -643,7 +643,7 @@ def test_stages_and_swap_follow_the_step():
 
 
 def test_swapped_simulated_pairs_are_the_inverse_motion():
-    from lidarreg.sim import LidarModel, SimulatedPairs
+    from lidarreg.data.sim import LidarModel, SimulatedPairs
 
     pairs = SimulatedPairs(LidarModel("tiny", tuple(TINY_ELEVATIONS), 256, 60.0), 4, seed=2, length=4)
     s, t, T = pairs.pair(1)
@@ -706,7 +706,7 @@ class _Oracle(torch.nn.Module):
 
 
 def test_validation_scores_and_keeps_the_best(tmp_path):
-    from lidarreg.sim import LidarModel
+    from lidarreg.data.sim import LidarModel
     from lidarreg.train import ValidationConfig
     from lidarreg.train.validation import Validator
 
@@ -767,7 +767,7 @@ def test_best_key_weighs_rotation_and_translation():
 
 def test_offset_injection_measures_what_the_refiner_corrects(tmp_path):
     from lidarreg.geometry import se3_from_qt
-    from lidarreg.sim import LidarModel
+    from lidarreg.data.sim import LidarModel
     from lidarreg.train import ValidationConfig
     from lidarreg.train.validation import INJECT_OFFSET, Validator
 

@@ -67,8 +67,8 @@ def test_the_refiner_corrects_a_start_off_the_true_pose(bundled):
     frames apart, in both orders (a drive of the card's seeds, not of the training or the
     validation)."""
     from lidarreg.geometry import se3_from_qt, se3_to_qt
-    from lidarreg.metrics import registration_errors
-    from lidarreg.sim import Simulator
+    from lidarreg.evaluation.metrics import registration_errors
+    from lidarreg.data.sim import Simulator
     from lidarreg.train.validation import offset_poses
 
     if bundled.config.output_level == 3:

@@ -90,7 +90,7 @@ def test_a_users_backbone_is_checked_built_registers_trains_and_loads(user_backb
     with pytest.raises(TypeError, match="backbone 'my_point_mlp' takes no setting 'depth'; its settings: width, hidden"):
         recipes.create_model("regformer_pp_kitti", backbone="my_point_mlp", backbone_kwargs={"depth": 2})
     # registers two real KITTI scans
-    source, target = (lidarreg.io.read_points(kitti_path(f)) for f in (0, 1))
+    source, target = (lidarreg.data.io.read_points(kitti_path(f)) for f in (0, 1))
     T = lidarreg.register(model, source, target)
     assert T.shape == (4, 4) and np.isfinite(T).all()
     assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4) and np.allclose(T[3], [0, 0, 0, 1])

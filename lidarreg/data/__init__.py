@@ -9,9 +9,7 @@
 * :mod:`lidarreg.data.augment`: the training augmentation (ground truth updated);
 * :mod:`lidarreg.data.sim`: a LiDAR simulator that writes KITTI-format drives with exact poses.
 
-The subpackages load on first access (``lidarreg.data.sim``); the older paths
-``lidarreg.io``, ``lidarreg.datasets``, ``lidarreg.pairs``, ``lidarreg.augment`` and
-``lidarreg.sim`` are aliases of these modules.
+The subpackages load on first access (``lidarreg.data.sim``).
 """
 
 from __future__ import annotations

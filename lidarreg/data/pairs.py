@@ -15,7 +15,7 @@ Protocols (callables that yield pairs; ``.pairs(data)`` gives a list):
   Predator / GeoTransformer, without their off-by-one; see the class);
 * :class:`Consecutive`: ``i -> i + 1``.
 
-``data`` is a :mod:`lidarreg.datasets` dataset (its ``poses`` and
+``data`` is a :mod:`lidarreg.data.datasets` dataset (its ``poses`` and
 ``segment_ids`` are used, no points are read) or poses: an ``(N, 4, 4)``
 array or a list of ``(4, 4)`` / ``None``. Frames without a pose (``None`` or
 non-finite) are never paired, and scans of different segments (scenes, logs)
@@ -183,7 +183,7 @@ class MinDistance(PairProtocol):
     """Pairs of frames at least ``d`` metres apart (the ">= 10 m" KITTI protocol).
 
     Distances are between the sensor origins of the poses (``P[:3, 3]``; for
-    :class:`~lidarreg.datasets.KITTIOdometry` the LiDAR, for the raw KITTI
+    :class:`~lidarreg.data.datasets.KITTIOdometry` the LiDAR, for the raw KITTI
     pose files the camera 0, about 0.27 m from it).
 
     Rule (``rule="at_least"``, default): the target of start frame ``i`` is

@@ -12,8 +12,7 @@
 * :mod:`lidarreg.evaluation.hard_set`: the hard simulated pairs the confidence is calibrated on;
 * :mod:`lidarreg.evaluation.plots`: recall curves, trajectories, learning curves.
 
-The modules load on first access; ``lidarreg.metrics`` is an alias of
-:mod:`lidarreg.evaluation.metrics`.
+The modules load on first access.
 """
 
 from __future__ import annotations

@@ -49,7 +49,7 @@ THIRD_TEST_SEEDS: tuple[tuple[int, ...], tuple[int, ...]] = ((6400, 6401, 6402),
 GAPS: tuple[int, ...] = (10, 20, 40, 60, 80)
 #: the anchor frames of every drive's gaps
 ANCHORS: tuple[int, ...] = (0, 80)
-#: :class:`lidarreg.sim.WorldConfig` fields of the sparse city: parks, few houses, no towers
+#: :class:`lidarreg.data.sim.WorldConfig` fields of the sparse city: parks, few houses, no towers
 SPARSE_WORLD: dict[str, float] = {"p_urban": 0.0, "p_residential": 0.1, "traffic_density": 0.3}
 
 

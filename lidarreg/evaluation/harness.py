@@ -10,13 +10,13 @@ one from a name or a checkpoint path, optionally polished by GICP (``refine="gic
 :func:`evaluate` reads the two scans of every pair, calls the method **from the identity**
 (``init=None``, every method alike), times only that call (``time.perf_counter``; reading
 the files is excluded), and scores the estimate against the pair's ground truth with
-:mod:`lidarreg.metrics` (RTE, RRE, RR over N, means over successful **and** all pairs,
+:mod:`lidarreg.evaluation.metrics` (RTE, RRE, RR over N, means over successful **and** all pairs,
 per-sequence rows). Every estimate carries a confidence
 (:func:`lidarreg.evaluation.baselines.estimate`: the network's own, else the pose scored by
 :func:`~lidarreg.evaluation.baselines.score_pose`, untimed), summarised by the AUROC of the
 confidence against success and the shares of successes and failures accepted.
 
-Pairs come from a protocol of :mod:`lidarreg.pairs` or a published list
+Pairs come from a protocol of :mod:`lidarreg.data.pairs` or a published list
 (:func:`parse_protocol`): ``frame-gap:K`` (HRegNet / RegFormer, ``i -> i + K``, ground truth
 from the poses), ``min-distance:D`` (each frame with the first one at least ``D`` m away,
 chained), ``consecutive``, or ``list:FILE`` (an HRegNet ``.txt`` list or GeoTransformer's
@@ -285,7 +285,7 @@ def open_kitti(
 
 def parse_protocol(spec: str) -> PairProtocol | list[Pair]:
     """``frame-gap:K``, ``min-distance:D``, ``consecutive`` or ``list:FILE`` (``.txt`` HRegNet,
-    ``.pkl`` GeoTransformer) -> a protocol of :mod:`lidarreg.pairs` or the list's pairs."""
+    ``.pkl`` GeoTransformer) -> a protocol of :mod:`lidarreg.data.pairs` or the list's pairs."""
     name, _, arg = str(spec).partition(":")
     name = name.strip().lower().replace("_", "-")
     try:
@@ -520,9 +520,9 @@ def evaluate(
     """Register every pair with ``method`` and score it.
 
     Args:
-        data: a sequence dataset (:mod:`lidarreg.datasets`), or ``{sequence label: dataset}``
+        data: a sequence dataset (:mod:`lidarreg.data.datasets`), or ``{sequence label: dataset}``
             (labels as :func:`sequence_label`: ``"08"``), e.g. from :func:`open_kitti`.
-        protocol: a protocol of :mod:`lidarreg.pairs`, a list of :class:`~lidarreg.pairs.Pair`
+        protocol: a protocol of :mod:`lidarreg.data.pairs`, a list of :class:`~lidarreg.data.pairs.Pair`
             (a published list: pairs are matched to datasets by their ``sequence``), or a
             :func:`parse_protocol` string.
         method: ``method(source, target, init=None) -> (4, 4)``, or a :func:`get_method` spec.

@@ -527,7 +527,7 @@ def run_odometry(
     method, which is wrapped in :class:`PairwiseOdometry`) over scans in order.
 
     Args:
-        scans: (N_i, 3+) point arrays, or :class:`lidarreg.datasets.Scan` objects.
+        scans: (N_i, 3+) point arrays, or :class:`lidarreg.data.datasets.Scan` objects.
         odometry: see above.
         total: number of scans (for the progress bar).
         progress: show a tqdm bar (on stderr).

@@ -58,7 +58,7 @@ def plot_recall_curves(
         rte_thresholds: x values of the left panel (m); default 0 .. ``rte_threshold``.
         rre_thresholds: x values of the right panel (degrees); default 0 .. ``rre_threshold``.
         rte_threshold, rre_threshold: the fixed threshold of the other criterion
-            (:func:`lidarreg.metrics.recall_curve`); the curves end at the method's RR.
+            (:func:`lidarreg.evaluation.metrics.recall_curve`); the curves end at the method's RR.
         title: figure title.
 
     Returns:

@@ -19,7 +19,7 @@ complete default config (:func:`dump_config` of :func:`default_config`).
 Defaults are the paper's where it gives them (Sec. 4 "Implement Details": Adam with
 beta 0.9 / 0.999, lr 1e-3 decaying exponentially every 200000 steps until 1e-5, batch 16)
 and otherwise the reference code's (the decay rate 0.7 of the PWCLO-Net family, the
-augmentation of ``lidarreg.augment``).
+augmentation of ``lidarreg.data.augment``).
 """
 
 from __future__ import annotations
@@ -142,10 +142,10 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class SimulatorConfig:
-    """Pairs simulated in memory by :class:`lidarreg.sim.SimulatedPairs` (about 0.3 s per HDL-64 scan)."""
+    """Pairs simulated in memory by :class:`lidarreg.data.sim.SimulatedPairs` (about 0.3 s per HDL-64 scan)."""
 
     sensor: Optional[Union[str, dict[str, Any]]] = None
-    """A preset of ``lidarreg.sim.LIDAR_MODELS``, a mapping of ``lidarreg.sim.LidarModel`` fields,
+    """A preset of ``lidarreg.data.sim.LIDAR_MODELS``, a mapping of ``lidarreg.data.sim.LidarModel`` fields,
     or None: the model's sensor preset."""
     frame_gap: Union[int, tuple[int, int]] = 10
     """Frames between source and target (10 at 10 Hz, the KITTI protocol) or a (lo, hi) range."""
@@ -165,7 +165,7 @@ class SimulatorConfig:
 
 @dataclass(frozen=True)
 class DatasetConfig:
-    """Pairs of a :mod:`lidarreg.datasets` dataset chosen by a pair protocol of :mod:`lidarreg.pairs`."""
+    """Pairs of a :mod:`lidarreg.data.datasets` dataset chosen by a pair protocol of :mod:`lidarreg.data.pairs`."""
 
     kind: str = "kitti"
     """``kitti`` (KITTIOdometry), ``nuscenes``, ``argoverse2`` or ``generic`` (GenericFolder)."""
@@ -182,7 +182,7 @@ class DatasetConfig:
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    """The training augmentation of :func:`lidarreg.augment.augment_pair` (ground truth updated)."""
+    """The training augmentation of :func:`lidarreg.data.augment.augment_pair` (ground truth updated)."""
 
     enabled: bool = True
     max_yaw_deg: float = 45.0

@@ -3,16 +3,16 @@
 Every training pair is ``(source (N, C) float32, target (M, C) float32, T (4, 4) float32)``
 with ``T`` mapping source points into the target frame (``docs/conventions.md``). Sources:
 
-* :func:`simulated_pairs`: :class:`lidarreg.sim.SimulatedPairs` (optionally with its scan
+* :func:`simulated_pairs`: :class:`lidarreg.data.sim.SimulatedPairs` (optionally with its scan
   cache on disk, since an HDL-64 scan costs about 0.3 s to simulate);
-* :class:`DatasetPairs`: scans of :mod:`lidarreg.datasets` datasets paired by a protocol of
-  :mod:`lidarreg.pairs` (:func:`parse_protocol` reads ``frame-gap:10``, ``min-distance:10``).
+* :class:`DatasetPairs`: scans of :mod:`lidarreg.data.datasets` datasets paired by a protocol of
+  :mod:`lidarreg.data.pairs` (:func:`parse_protocol` reads ``frame-gap:10``, ``min-distance:10``).
 
 Randomness is a pure function of ``(seed, step, slot)``: :class:`StepSampler` gives the
 ``B`` pairs of every global step (a seeded permutation per epoch, split evenly over the
 ranks) as :class:`PairKey` (pair index, augmentation seed, step), and :class:`AugmentedPairs`
 draws with that seed the frame gap of the curriculum stage of the step, whether the pair is
-swapped, and the augmentation of :func:`lidarreg.augment.augment_pair`. So the data of step ``s`` does not
+swapped, and the augmentation of :func:`lidarreg.data.augment.augment_pair`. So the data of step ``s`` does not
 depend on how the run was cut into chunks, nor on the number of processes.
 """
 
@@ -58,11 +58,11 @@ def step_seed(seed: int, stream: int, *keys: int) -> np.random.SeedSequence:
 
 # ------------------------------------------------------------------------- protocols
 def parse_protocol(text: str):
-    """A pair protocol of :mod:`lidarreg.pairs` from a string.
+    """A pair protocol of :mod:`lidarreg.data.pairs` from a string.
 
-    ``frame-gap:K`` (:class:`~lidarreg.pairs.FrameGap`), ``min-distance:D`` with optional
-    ``,start=every``, ``,rule=fcgf``, ``,max_gap=N`` (:class:`~lidarreg.pairs.MinDistance`),
-    ``consecutive`` (:class:`~lidarreg.pairs.Consecutive`). Underscores may replace dashes.
+    ``frame-gap:K`` (:class:`~lidarreg.data.pairs.FrameGap`), ``min-distance:D`` with optional
+    ``,start=every``, ``,rule=fcgf``, ``,max_gap=N`` (:class:`~lidarreg.data.pairs.MinDistance`),
+    ``consecutive`` (:class:`~lidarreg.data.pairs.Consecutive`). Underscores may replace dashes.
 
     Raises:
         ValueError: an unknown protocol or bad parameters (the message shows the syntax).
@@ -96,7 +96,7 @@ def parse_protocol(text: str):
 
 # -------------------------------------------------------------------------- datasets
 def open_datasets(cfg: DatasetConfig) -> list:
-    """The :mod:`lidarreg.datasets` datasets a :class:`DatasetConfig` names (one per KITTI sequence)."""
+    """The :mod:`lidarreg.data.datasets` datasets a :class:`DatasetConfig` names (one per KITTI sequence)."""
     from lidarreg.data import datasets as D
 
     opts = dict(cfg.options)
@@ -116,11 +116,11 @@ class DatasetPairs(Dataset):
     """Pairs of scans of sequence datasets, chosen by a pair protocol.
 
     Item ``i`` is ``(source, target, T)`` (float32 tensors; all columns of the scans are
-    kept, x, y, z first); :attr:`pairs` holds ``(dataset number, lidarreg.pairs.Pair)``.
+    kept, x, y, z first); :attr:`pairs` holds ``(dataset number, lidarreg.data.pairs.Pair)``.
 
     Args:
-        datasets: :mod:`lidarreg.datasets` datasets (their poses define the ground truth).
-        protocol: a :class:`lidarreg.pairs.PairProtocol` or a string for :func:`parse_protocol`.
+        datasets: :mod:`lidarreg.data.datasets` datasets (their poses define the ground truth).
+        protocol: a :class:`lidarreg.data.pairs.PairProtocol` or a string for :func:`parse_protocol`.
     """
 
     def __init__(self, datasets: Sequence, protocol) -> None:
@@ -143,8 +143,8 @@ class DatasetPairs(Dataset):
 
 # ------------------------------------------------------------------------- simulator
 def simulator_sensor(sensor, model_sensor):
-    """The simulator's sensor: ``sensor`` (a preset of ``lidarreg.sim.LIDAR_MODELS`` or a mapping of
-    :class:`lidarreg.sim.LidarModel` fields) or, when it is None, the model's sensor preset
+    """The simulator's sensor: ``sensor`` (a preset of ``lidarreg.data.sim.LIDAR_MODELS`` or a mapping of
+    :class:`lidarreg.data.sim.LidarModel` fields) or, when it is None, the model's sensor preset
     ``model_sensor`` (a preset name, or a :class:`lidarreg.Sensor` equal to a preset).
 
     Raises:
@@ -187,7 +187,7 @@ def simulator_sensor(sensor, model_sensor):
 
 
 def simulated_pairs(cfg: SimulatorConfig, model_sensor=None) -> Dataset:
-    """:class:`lidarreg.sim.SimulatedPairs` of a :class:`SimulatorConfig` (with its scan cache in
+    """:class:`lidarreg.data.sim.SimulatedPairs` of a :class:`SimulatorConfig` (with its scan cache in
     ``cache_dir`` when set). ``model_sensor``: the model's sensor, used when ``cfg.sensor`` is None."""
     from lidarreg.data.sim import SimulatedPairs
 
@@ -230,7 +230,7 @@ class AugmentedPairs(Dataset):
     1. at the frame gap of the curriculum stage in force at ``start + step`` (drawn from its
        range; pair datasets with a ``pair(i, gap, reverse=)`` method, i.e. the simulator),
     2. swapped with probability ``cfg.swap`` (source and target exchanged, ``T -> T^-1``),
-    3. augmented by :func:`lidarreg.augment.augment_pair` (the stage's yaw / translation
+    3. augmented by :func:`lidarreg.data.augment.augment_pair` (the stage's yaw / translation
        ranges replace the config's),
 
     all drawn from ``numpy.random.default_rng(seed)`` in this order. A plain ``(index, seed)``

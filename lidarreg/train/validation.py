@@ -86,7 +86,7 @@ class Validator:
 
     Args:
         cfg: the validation settings.
-        sensor: a simulator preset name or :class:`lidarreg.sim.LidarModel`.
+        sensor: a simulator preset name or :class:`lidarreg.data.sim.LidarModel`.
         cache_dir: folder of the scan cache (None: simulate every time the set is built).
         batch: pairs per forward pass.
     """

@@ -1,6 +1,6 @@
 """Sequence datasets: LiDAR scans with their poses, read lazily.
 
->>> from lidarreg.datasets import KITTIOdometry
+>>> from lidarreg.data.datasets import KITTIOdometry
 >>> seq = KITTIOdometry("/data/kitti/odometry", 8)  # doctest: +SKIP
 >>> scan = seq[0]  # doctest: +SKIP
 >>> scan.points.shape, scan.pose.shape  # doctest: +SKIP

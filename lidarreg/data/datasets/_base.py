@@ -49,7 +49,7 @@ class SequenceDataset(Sequence):
     * ``timestamps``: ``(N,)`` float64 seconds or ``None``;
     * ``segment_ids``: ``(N,)`` int64; scans with different ids belong to
       different recordings (scenes, logs) whose worlds are unrelated, and the
-      pair protocols of :mod:`lidarreg.pairs` never pair across them;
+      pair protocols of :mod:`lidarreg.data.pairs` never pair across them;
     * ``segment_names``: one name per segment id.
     """
 

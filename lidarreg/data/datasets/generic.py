@@ -16,7 +16,7 @@ __all__ = ["GenericFolder"]
 
 
 class GenericFolder(SequenceDataset):
-    """The point files of a folder (any :data:`lidarreg.io.SUPPORTED_EXTENSIONS`), sorted by name.
+    """The point files of a folder (any :data:`lidarreg.data.io.SUPPORTED_EXTENSIONS`), sorted by name.
 
     Poses are optional:
 

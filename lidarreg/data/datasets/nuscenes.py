@@ -71,7 +71,7 @@ class NuScenes(SequenceDataset):
     of a scene by timestamp. Without ``scene.json``/``sample.json`` the
     segments are the ``prev``/``next`` chains of ``sample_data`` (one per
     scene), named by their first token. Scans of different segments are never
-    paired by :mod:`lidarreg.pairs`.
+    paired by :mod:`lidarreg.data.pairs`.
 
     Args:
         root: the dataset folder (holding ``samples/``, ``sweeps/``, ``<version>/``).

@@ -1,6 +1,6 @@
 """Reading and writing LiDAR point files as (N, C) float32 arrays.
 
->>> from lidarreg.io import read_points
+>>> from lidarreg.data.io import read_points
 >>> points, info = read_points("000000.bin", with_info=True)  # doctest: +SKIP
 >>> info.names  # doctest: +SKIP
 ('x', 'y', 'z', 'intensity')

@@ -1,4 +1,4 @@
-"""File-name extensions understood by :mod:`lidarreg.io`."""
+"""File-name extensions understood by :mod:`lidarreg.data.io`."""
 
 from __future__ import annotations
 

@@ -9,7 +9,7 @@ __all__ = ["PointFileInfo"]
 
 @dataclass(frozen=True)
 class PointFileInfo:
-    """What :func:`lidarreg.io.read_points` learned about a file.
+    """What :func:`lidarreg.data.io.read_points` learned about a file.
 
     Attributes:
         path: the file, as passed (``os.fspath``).

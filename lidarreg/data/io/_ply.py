@@ -220,7 +220,7 @@ def write_ply(path: str, points: np.ndarray, names: tuple[str, ...], encoding: s
     if encoding not in _WRITE_ENCODINGS:
         raise ValueError(f"{path}: PLY encoding must be one of {', '.join(_WRITE_ENCODINGS)}, got {encoding!r}")
     header = (
-        f"ply\nformat {encoding} 1.0\ncomment written by lidarreg.io\nelement vertex {points.shape[0]}\n"
+        f"ply\nformat {encoding} 1.0\ncomment written by lidarreg.data.io\nelement vertex {points.shape[0]}\n"
         + "".join(f"property float {n}\n" for n in names)
         + "end_header\n"
     )

@@ -1,4 +1,4 @@
-"""Exceptions and warnings raised by :mod:`lidarreg.io`.
+"""Exceptions and warnings raised by :mod:`lidarreg.data.io`.
 
 All errors about a file's *content* derive from :class:`PointFileError`, which
 is a :class:`ValueError`, so ``except ValueError`` keeps working. A missing file

@@ -1,4 +1,4 @@
-"""``lidarreg.sim``: a procedural LiDAR simulator for registration pairs with known poses.
+"""``lidarreg.data.sim``: a procedural LiDAR simulator for registration pairs with known poses.
 
 A seeded city (:class:`World`: streets, buildings with facade relief, trees, poles, parked
 and moving cars, pedestrians on a sloped, bumpy ground), spinning-LiDAR models of the
@@ -8,7 +8,7 @@ presets of :mod:`lidarreg.sensors` (:data:`LIDAR_MODELS`), a fast vectorised ray
 writes a KITTI-format sequence (``lidarreg simulate`` on the command line). See
 ``docs/simulator.md``.
 
->>> from lidarreg.sim import Simulator
+>>> from lidarreg.data.sim import Simulator
 >>> sim = Simulator("hdl64", seed=0)
 >>> points, pose = sim.sequence(2)[1]  # doctest: +SKIP
 """

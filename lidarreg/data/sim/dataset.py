@@ -1,6 +1,6 @@
 """Simulated training pairs in memory, and KITTI-format sequences on disk.
 
-On disk a sequence has the flat layout read by ``lidarreg.datasets.KITTIOdometry``::
+On disk a sequence has the flat layout read by ``lidarreg.data.datasets.KITTIOdometry``::
 
     DIR/velodyne/000000.bin ...   float32 x, y, z, intensity (KITTI .bin)
     DIR/poses.txt                 one row per frame: the 3x4 camera-0 pose, row-major, 12 numbers
@@ -10,7 +10,7 @@ On disk a sequence has the flat layout read by ``lidarreg.datasets.KITTIOdometry
 ``poses.txt`` holds camera poses as KITTI's ground truth does: with ``Tr`` the
 velodyne-to-camera transform and ``P_lidar`` the pose of a frame in the lidar frame of
 frame 0, ``P_cam = Tr @ P_lidar @ inv(Tr)``; read back with ``P_lidar = inv(Tr) @ P_cam @ Tr``
-(:func:`camera_to_lidar_poses`; ``lidarreg.datasets.KITTIOdometry(DIR)`` does this on reading).
+(:func:`camera_to_lidar_poses`; ``lidarreg.data.datasets.KITTIOdometry(DIR)`` does this on reading).
 """
 
 from __future__ import annotations
@@ -133,7 +133,7 @@ class SimulatedPairs(Dataset):
     scan simulated once serves every gap and every later run with the same simulator settings.
 
     Args:
-        sensor: preset name or :class:`~lidarreg.sim.LidarModel`.
+        sensor: preset name or :class:`~lidarreg.data.sim.LidarModel`.
         frame_gap: frames between source and target (10 at 10 Hz: 0-15 m apart, as the
             KITTI registration benchmarks), or ``(lo, hi)`` for a random gap per item.
         seed: dataset seed.
@@ -240,7 +240,7 @@ class SimulatedPairs(Dataset):
 
 def cached_scan(path: Path | None, simulate) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(points, pose, labels)`` of a scan from its cache file ``path`` (``.npz``), or from
-    ``simulate()`` (a :class:`~lidarreg.sim.SimulatedScan`), then written to ``path`` atomically
+    ``simulate()`` (a :class:`~lidarreg.data.sim.SimulatedScan`), then written to ``path`` atomically
     (a temporary file renamed). ``path=None``: no cache. A damaged file is simulated again."""
     if path is not None and path.exists():
         try:

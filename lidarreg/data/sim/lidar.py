@@ -2,7 +2,7 @@
 
 A :class:`LidarModel` fixes the beams (elevation of every laser), the firings per
 revolution, the range limits and the noise; :func:`cast_scan` casts its ``H x W`` rays into
-a :class:`lidarreg.sim.world.World` from one pose and returns a :class:`SimulatedScan` whose
+a :class:`lidarreg.data.sim.world.World` from one pose and returns a :class:`SimulatedScan` whose
 points are stored laser by laser in scan order, like a KITTI ``.bin`` file (so that
 :func:`lidarreg.recover_rings` recovers the lasers).
 
@@ -211,7 +211,7 @@ class SimulatedScan:
         points: (N, 4) float32 x, y, z (sensor frame: x forward, y left, z up) and
             intensity in [0, 1], laser by laser in scan order.
         ring: (N,) int16 laser of every point (0 = the highest beam).
-        labels: (N,) uint8 semantic label (:data:`lidarreg.sim.LABELS`).
+        labels: (N,) uint8 semantic label (:data:`lidarreg.data.sim.LABELS`).
         pose: (4, 4) float64 world-from-sensor pose at the time of the scan.
         time: seconds.
     """

@@ -19,16 +19,16 @@ class Simulator:
 
     Args:
         sensor: a preset name (``"hdl64"``, ``"hdl32"``, ``"av2"``, ``"vlp16"``,
-            ``"os1-64"``, ``"os1-128"``) or a :class:`~lidarreg.sim.LidarModel`.
+            ``"os1-64"``, ``"os1-128"``) or a :class:`~lidarreg.data.sim.LidarModel`.
         seed: seeds the city, the trajectory and the sensor noise.
-        world_config: :class:`~lidarreg.sim.WorldConfig` of the city.
+        world_config: :class:`~lidarreg.data.sim.WorldConfig` of the city.
         rate_hz: frame rate (10 Hz as KITTI).
         max_speed: speed limit of the ego vehicle in m/s.
         dynamic: simulate moving cars and pedestrians.
 
     Example::
 
-        >>> from lidarreg.sim import Simulator
+        >>> from lidarreg.data.sim import Simulator
         >>> sim = Simulator("hdl64", seed=0)
         >>> frames = sim.sequence(11)              # [(points (N, 4) float32, pose (4, 4)), ...]
         >>> T_0_to_10 = np.linalg.inv(frames[10][1]) @ frames[0][1]  # doctest: +SKIP

@@ -1,7 +1,7 @@
 """Seeded vehicle trajectories through the simulated city.
 
 The ego vehicle drives in the rightmost lane of the street grid of a
-:class:`~lidarreg.sim.world.World`, choosing at every intersection to go straight, left
+:class:`~lidarreg.data.sim.world.World`, choosing at every intersection to go straight, left
 or right (never back); corners are circular arcs (right turns tighter than left ones).
 Its speed follows random "desired speed" episodes between 0 (a stop) and ``max_speed``
 with comfortable acceleration, braking and a lateral-acceleration limit in the turns,
