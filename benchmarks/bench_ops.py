@@ -15,7 +15,8 @@ correlation: scan 0's structure map rotated by 240 yaws against scan 5's, shifts
 cells), ``rotate_cells`` (scan 0's structure map turned by those 240 yaws), ``slot_max`` (the finest set upconv's pooling, forward and backward, against
 ``torch.max``), ``cell_height_span`` (a structure map of scans 0 and 5), ``cell_lowest_z`` and
 ``cell_plane_sums`` (the ground plane's passes over scans 0 and 5), ``scan_rings`` (the lasers of
-scan 0 from its point order), ``window_moments`` (the refiner's plane fits of scan 0's level-0 and level-1
+scan 0 from its point order), ``range_columns`` (the projection's pass over scan 0's points),
+``group_median`` (the median elevation of each of scan 0's lasers), ``window_moments`` (the refiner's plane fits of scan 0's level-0 and level-1
 points to its dense image) and ``gather_points`` against a plain copy of the same number of bytes (the bound any
 gather kernel could reach).
 
@@ -245,6 +246,33 @@ def main() -> int:
                             ms=ms, speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
     results[-1]["identical"] = all(torch.equal(o[0], outs["reference"][0]) and torch.equal(o[1], outs["reference"][1])
                                    for o in outs.values())
+
+    # range_columns and group_median: the per-point pass of RangeProjection and its row order
+    # (the median elevation of each laser) on scan 0
+    from lidarreg.layers.projection import _rings_from_order
+
+    geometry = _scan_angles(torch.from_numpy(kitti_scan(0)[:, :3]))
+    ring = _rings_from_order(geometry, 64)
+    x, finite, az, elev = (g.to(device) for g in geometry)
+    sensor = lidarreg.get_sensor("hdl64")
+    kw = dict(width=sensor.width, min_range=float(sensor.min_range), max_range=float(sensor.max_range))
+    ok = ring >= 0
+    elev_deg, ring = torch.rad2deg(geometry[3][ok]).to(device), ring[ok].to(device)
+    point_cases = (("range_columns", f"{x.shape[1]} points of a KITTI scan, 1792 columns",
+                    lambda be: lidarreg_ops.range_columns(x, finite, az, elev, backend=be, **kw)),
+                   ("group_median", f"{ring.numel()} elevations of a KITTI scan, 64 lasers",
+                    lambda be: lidarreg_ops.group_median(elev_deg, ring, backend=be)))
+    for op, case, call in point_cases:
+        base, outs = None, {}
+        for be in [b for b in backends if b in ("reference", "cpu")]:
+            fn = lambda be=be, call=call: call(be)  # noqa: E731
+            ms = median_ms(fn, device, repeat=args.repeat)
+            base = ms if be == "reference" else base
+            outs[be] = fn()
+            results.append(dict(op=op, case=case, backend=be, ms=ms, speedup=base / ms,
+                                peak_mib=peak_memory_mib(fn, device)))
+        results[-1]["identical"] = all(all(torch.equal(a, b) for a, b in zip(o, outs["reference"]))
+                                       for o in outs.values())
 
     # window_moments: the plane fits of block_planes at levels 0 and 1 of a 64 x 1792 scan
     img = lidarreg.RangeProjection("hdl64")([torch.from_numpy(kitti_scan(0)[:, :3])])

@@ -15,6 +15,8 @@ implementations:
 | ``cell_height_span`` | ``reference.cell_height_span`` | C++/OpenMP kernel | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``window_moments`` | ``reference.window_moments`` | C++/OpenMP kernel | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``scan_rings`` | ``reference.scan_rings`` | C++ kernel (one sequential pass) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
+| ``group_median`` | ``reference.group_median`` | C++/OpenMP kernel (a counting sort, then a selection per group) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
+| ``range_columns`` | ``reference.range_columns`` | C++/OpenMP kernel (one pass) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``cell_lowest_z``, ``cell_plane_sums`` | ``reference.ground_cells`` | C++/OpenMP kernels | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``gather_points`` | none (the op is plain PyTorch) | none | none | none |
 
@@ -30,8 +32,10 @@ from ._build import LidarregOpsBuildWarning, build, cache_dir, ensure_loaded, ex
 from .cell_height_span import cell_height_span
 from .gather import gather_points
 from .ground_cells import cell_lowest_z, cell_plane_sums
+from .group_median import group_median
 from .knn import knn_points, radius_search
 from .neighbour_mlp_max import neighbour_mlp_max
+from .range_columns import range_columns
 from .range_scatter import range_scatter
 from .rotate_cells import rotate_cells
 from .scan_rings import scan_rings
@@ -52,9 +56,11 @@ __all__ = [
     "ensure_loaded",
     "extension_status",
     "gather_points",
+    "group_median",
     "knn_points",
     "neighbour_mlp_max",
     "radius_search",
+    "range_columns",
     "range_scatter",
     "rotate_cells",
     "scan_rings",

@@ -70,6 +70,8 @@ _EXTENSIONS: dict[str, dict] = {
             "cell_height_span/cell_height_span_cpu.cpp",
             "ground_cells/ground_cells_cpu.cpp",
             "scan_rings/scan_rings_cpu.cpp",
+            "group_median/group_median_cpu.cpp",
+            "range_columns/range_columns_cpu.cpp",
         ],
         # no FP contraction: the kernels must round exactly like the reference
         "extra_cflags": ["-O3", "-fopenmp", "-ffp-contract=off"],

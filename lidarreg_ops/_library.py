@@ -40,6 +40,11 @@ LIB.define(
     "float band) -> (Tensor, Tensor)"
 )
 LIB.define("scan_rings(Tensor az, Tensor elev, float max_jump, int reach) -> (Tensor, Tensor)")
+LIB.define("group_median(Tensor values, Tensor groups, int num_groups) -> (Tensor, Tensor)")
+LIB.define(
+    "range_columns(Tensor x, Tensor finite, Tensor az, Tensor elev, int width, float min_range, float max_range) "
+    "-> (Tensor, Tensor, Tensor, Tensor)"
+)
 LIB.define("slot_max_backward(Tensor grad, Tensor index, int k) -> Tensor")
 
 
@@ -116,6 +121,18 @@ def _cell_lowest_z_fake(xyz, mask, cell, r_min, r_max, grid):
 def _cell_plane_sums_fake(xyz, mask, coef, cell, r_min, r_max, grid, band):
     B = xyz.shape[0]
     return xyz.new_empty((B, grid * grid, 3)), xyz.new_empty((B, grid * grid), dtype=torch.long)
+
+
+@torch.library.register_fake("lidarreg::group_median")
+def _group_median_fake(values, groups, num_groups):
+    return values.new_empty((num_groups,)), groups.new_empty((num_groups,))
+
+
+@torch.library.register_fake("lidarreg::range_columns")
+def _range_columns_fake(x, finite, az, elev, width, min_range, max_range):
+    n = x.shape[1]
+    return (x.new_empty((n,), dtype=torch.float32), x.new_empty((n,), dtype=torch.long),
+            x.new_empty((n,), dtype=torch.int8), x.new_empty((n,)))
 
 
 @torch.library.register_fake("lidarreg::scan_rings")

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from lidarreg_ops import range_scatter, scan_rings
+from lidarreg_ops import group_median, range_columns, range_scatter, scan_rings
 
 from ..sensors import ROW_MODES, Sensor, get_sensor
 from .range_image import ProjectionStats, RangeImage
@@ -237,30 +237,17 @@ def _rank_rings(ring: torch.Tensor, elev: torch.Tensor, height: int) -> tuple[to
     row_elev = torch.full((height,), math.nan, dtype=torch.float64, device=ring.device)
     if ring.numel() == 0:
         return ring.clone(), row_elev
-    # ring ids are small non-negative ints: count them without sorting
-    present = torch.bincount(ring)
-    ids = torch.nonzero(present).flatten()
-    counts = present[ids]
-    lookup = torch.cumsum(present > 0, 0) - 1
-    inverse = lookup.index_select(0, ring)
+    median, count = group_median(elev, ring)  # (the lower median of each ring id, by selection)
+    ids = torch.nonzero(count).flatten()
     if ids.numel() > height:
         raise RingRecoveryError(f"the scan has {ids.numel()} distinct rings but the image has only {height} rows")
-    starts = torch.cumsum(counts, 0) - counts
-    if ring.numel() < 2 or bool((inverse[1:] >= inverse[:-1]).all()):
-        # rings stored one after the other (recovered from a laser-by-laser scan order):
-        # each group is a slice; the lower median of each, by selection instead of a sort
-        pos = torch.arange(ring.numel(), device=ring.device) - starts.index_select(0, inverse)
-        table = elev.new_full((ids.numel(), int(counts.max())), math.nan)
-        table[inverse, pos] = elev
-        med = torch.nanmedian(table, dim=1).values
-    else:
-        # sort by (ring, elevation); the lower median of each group sits in its middle
-        order = torch.argsort(inverse.double() * 1e4 + (elev + 90.0))
-        med = elev[order[starts + (counts - 1) // 2]]
+    med = median.index_select(0, ids)
     rank = torch.empty_like(ids)
     rank[torch.argsort(-med, stable=True)] = torch.arange(ids.numel(), device=ring.device)
     row_elev[rank] = med
-    return rank.index_select(0, inverse), row_elev
+    row_of_id = torch.empty_like(count)
+    row_of_id[ids] = rank
+    return row_of_id.index_select(0, ring), row_elev
 
 
 class RangeProjection(nn.Module):
@@ -307,18 +294,14 @@ class RangeProjection(nn.Module):
 
     # ------------------------------------------------------------------ geometry
     def _angles(self, geometry: tuple):
-        """Squared range, azimuth column, elevation (degrees) and reason codes of the
-        :func:`_scan_angles` of one cloud."""
+        """Squared range (float32, the scatter key), azimuth column, elevation (degrees) and
+        reason codes of the :func:`_scan_angles` of one cloud (:func:`lidarreg_ops.range_columns`,
+        whose codes are those of ``_OK`` .. ``_RANGE``)."""
         s = self.sensor
         x, finite, az, elev = geometry
-        r2 = x[0] * x[0] + x[1] * x[1]
-        r2 = r2 + x[2] * x[2]
-        rng = torch.sqrt(r2)
-        code = torch.where(rng > s.max_range, _RANGE, _OK).to(torch.int8)
-        code = torch.where((r2 == 0) | (rng <= s.min_range), _ORIGIN, code)
-        code = torch.where(finite, code, _NONFINITE).to(torch.int8)
-        col = torch.remainder(torch.floor(0.5 * (1.0 - az / math.pi) * s.width).long(), s.width)
-        return r2, col, torch.rad2deg(elev), code
+        key, col, code, elev_deg = range_columns(x, finite, az, elev, width=s.width, min_range=float(s.min_range),
+                                                 max_range=float(s.max_range))
+        return key, col, elev_deg, code
 
     def _ring_ids(self, pts: torch.Tensor, geometry: tuple, ring, strict: bool) -> torch.Tensor | None:
         """Ring ids (N,) for one cloud, or None when they cannot be had (non-strict)."""
@@ -351,7 +334,7 @@ class RangeProjection(nn.Module):
     def _locate(self, pts: torch.Tensor, geometry: tuple, mode: str, ring: torch.Tensor | None):
         """Pixel (row, col), scatter key and reason code of every point of one cloud."""
         s = self.sensor
-        r2, col, elev, code = self._angles(geometry)
+        key, col, elev, code = self._angles(geometry)
         if mode == "elevation":
             row = torch.floor((s.fov_up - elev) / s.fov * s.height).long()
             code[(code == _OK) & ((row < 0) | (row >= s.height))] = _FOV
@@ -366,7 +349,7 @@ class RangeProjection(nn.Module):
                 ok = has_pixel.nonzero().squeeze(1)
                 row = torch.full_like(col, -1)
                 row[ok], row_elev = _rank_rings(ring.index_select(0, ok), elev.index_select(0, ok), s.height)
-        return row, col, r2.float(), code, row_elev
+        return row, col, key, code, row_elev
 
     def _mode_and_rings(self, clouds: list[torch.Tensor], geometries: list, rings: list) -> tuple[str, list]:
         mode = self.rows or self.sensor.rows
@@ -454,18 +437,22 @@ class RangeProjection(nn.Module):
         cells, keys, codes, row_elevs = [], [], [], []
         for b, p in enumerate(clouds):
             row, col, key, code, row_elev = self._locate(p, geometries[b], mode, ids[b])
-            cells.append(torch.where(code == _OK, b * H * W + row.clamp(min=0) * W + col, -1))
+            cell = row * W + col  # (any value where the point has no pixel: the where drops it)
+            cells.append(torch.where(code == _OK, cell + b * H * W if b else cell, -1))
             keys.append(key)
             codes.append(code)
             row_elevs.append(row_elev)
-        cell = torch.cat(cells)
-        winner = range_scatter(cell, torch.cat(keys), B * H * W, backend=self.backend)
-        offsets = torch.tensor([0] + [p.shape[0] for p in clouds], device=device).cumsum(0)
+        cell, key = (cells[0], keys[0]) if B == 1 else (torch.cat(cells), torch.cat(keys))
+        winner = range_scatter(cell, key, B * H * W, backend=self.backend)  # (-1: no point)
         filled = winner >= 0
         # the points and one zero row that the empty pixels read
         table = torch.cat([p.to(dtype) for p in clouds] + [torch.zeros(1, ncol, dtype=dtype, device=device)])
         gathered = table.index_select(0, torch.where(filled, winner, table.shape[0] - 1))
-        index = torch.where(filled.view(B, H * W), winner.view(B, H * W) - offsets[:B, None], -1)
+        if B == 1:
+            index = winner.view(1, H * W)
+        else:
+            offsets = torch.tensor([0] + [p.shape[0] for p in clouds], device=device).cumsum(0)
+            index = torch.where(filled.view(B, H * W), winner.view(B, H * W) - offsets[:B, None], -1)
 
         stats = []
         for b, code in enumerate(codes):
