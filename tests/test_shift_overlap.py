@@ -24,9 +24,11 @@ def _masks(B, Y, H, W, frac, seed):
     (1, 240, 80, 80, 16, 0.1),   # the BEV search's maps
     (2, 5, 13, 17, 4, 0.5),      # non-square, a batch
     (1, 3, 9, 11, 0, 0.5),       # no shift
-    (2, 4, 21, 19, 7, 0.3),      # 15 shifts: one byte vector
-    (1, 3, 30, 30, 31, 0.4),     # 63 shifts: four vectors, shifts past the maps
-    (1, 2, 12, 10, 40, 0.6),     # 81 shifts: the general path
+    (2, 4, 21, 19, 7, 0.3),      # 15 shifts: one byte vector of 64
+    (1, 3, 30, 30, 31, 0.4),     # 63 shifts: one vector, shifts past the maps
+    (1, 2, 12, 10, 32, 0.6),     # 65 shifts: two vectors
+    (1, 3, 60, 60, 40, 0.3),     # 81 shifts: two vectors (the far search's +-40 cells)
+    (1, 2, 12, 10, 70, 0.6),     # 141 shifts: the general path
     (1, 2, 40, 40, 5, 1.0),      # full masks: 1600 cells, the 8-bit counters flushed six times
     (2, 3, 16, 16, 3, 0.0),      # empty masks
 ])

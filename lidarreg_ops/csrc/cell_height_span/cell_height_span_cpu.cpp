@@ -54,8 +54,8 @@ at::Tensor cell_height_span_cpu(const at::Tensor& xyz, const at::Tensor& mask, d
         const float u = (pb[n * 3] + e) / c, v = (pb[n * 3 + 1] + e) / c;
         if (!(u >= 0.0f && u < g && v >= 0.0f && v < g)) continue;  // NaN fails too
         const int64_t k = static_cast<int64_t>(std::floor(u)) * G + static_cast<int64_t>(std::floor(v));
-        if (z > h[k]) h[k] = z;
-        if (z < l[k]) l[k] = z;
+        h[k] = std::max(h[k], z);  // (branch-free: the new z is above or below at random)
+        l[k] = std::min(l[k], z);
       }
     }
   });

@@ -77,7 +77,7 @@ at::Tensor cell_lowest_z_cpu(const at::Tensor& xyz, const at::Tensor& mask, doub
       for (int64_t n = N * t / T, n1 = N * (t + 1) / T; n < n1; ++n) {
         if (!mb[n]) continue;
         const int64_t k = ring.cell(pb + n * 3);
-        if (k >= 0 && pb[n * 3 + 2] < l[k]) l[k] = pb[n * 3 + 2];
+        if (k >= 0) l[k] = std::min(l[k], pb[n * 3 + 2]);  // (branch-free minimum)
       }
     }
   });

@@ -3,8 +3,8 @@
 //   out[b, y, S + di, S + dj] = #{(u, v) : kernels[b, y, u, v] and image[b, u + di, v + dj]}
 //
 // for |di|, |dj| <= S, the image being false outside its H x W cells. Each (b, y) kernel is
-// scanned once for its set cells; a row of 2S + 1 shifts then takes one contiguous, vectorised
-// byte-to-16-bit add per set cell (from a zero-padded byte copy of the image), so the cost
+// scanned once for its set cells; a row of 2S + 1 shifts then takes contiguous, vectorised
+// byte adds of 64 shifts per set cell (from a zero-padded byte copy of the image), so the cost
 // grows with the set cells, not with H x W: the rotated structure maps of a bird's-eye-view
 // search are about a tenth set. Counts are exact (integers).
 #include <ATen/Parallel.h>
@@ -19,34 +19,38 @@ namespace lidarreg {
 namespace {
 
 #if defined(__GNUC__)  // GCC and clang vector extensions; other compilers take the plain loop
-typedef uint8_t u8x16 __attribute__((vector_size(16)));
+// 64 shifts a vector: one AVX-512 add where the CPU has it, two AVX2 or four SSE adds elsewhere
+typedef uint8_t u8x64 __attribute__((vector_size(64)));
+constexpr int64_t kLanes = 64;
 
 // Counts of the 2S + 1 = n shifts of every row si, for the set cells at_cell of one mask: per
-// cell and row, CH byte vectors of 16 shifts are added into 8-bit counters (flushed into 32-bit
-// totals every 255 cells, before they could wrap). The padded image has 16 CH - n readable
+// cell and row, CH byte vectors of 64 shifts are added into 8-bit counters (flushed into 32-bit
+// totals every 255 cells, before they could wrap). The padded image has 64 CH - n readable
 // bytes after every window.
 template <int CH>
 void count_rows(const uint8_t* pb, const int64_t* at_cell, int64_t cells, int64_t n, int64_t Wp, int32_t* ob) {
   for (int64_t si = 0; si < n; ++si) {  // di = si - S: the padded row u + si
-    int32_t total[CH * 16] = {};
+    int32_t total[CH * kLanes] = {};
     const uint8_t* base = pb + si * Wp;
     for (int64_t c0 = 0; c0 < cells; c0 += 255) {
       const int64_t c1 = std::min(cells, c0 + 255);
-      u8x16 acc[CH] = {};
+      u8x64 acc[CH] = {};
       for (int64_t c = c0; c < c1; ++c) {
-        const uint8_t* src = base + at_cell[c];  // padded[u + si, v + sj] for sj = 0 .. 16 CH - 1
+        const uint8_t* src = base + at_cell[c];  // padded[u + si, v + sj] for sj = 0 .. 64 CH - 1
         for (int q = 0; q < CH; ++q) {
-          u8x16 x;
-          std::memcpy(&x, src + 16 * q, 16);
+          u8x64 x;
+          std::memcpy(&x, src + kLanes * q, kLanes);
           acc[q] += x;
         }
       }
       for (int q = 0; q < CH; ++q)
-        for (int l = 0; l < 16; ++l) total[16 * q + l] += acc[q][l];
+        for (int l = 0; l < kLanes; ++l) total[kLanes * q + l] += acc[q][l];
     }
     std::memcpy(ob + si * n, total, n * sizeof(int32_t));
   }
 }
+#else
+constexpr int64_t kLanes = 16;
 #endif
 
 // The same for any n, one shift at a time.
@@ -71,7 +75,8 @@ at::Tensor shift_overlap_cpu(const at::Tensor& image, const at::Tensor& kernels,
               "shift_overlap: kernels must be a bool CPU tensor (B, Y, H, W) matching image (B, H, W)");
   TORCH_CHECK(max_shift >= 0, "shift_overlap: max_shift must be non-negative, got ", max_shift);
   const int64_t B = image.size(0), H = image.size(1), W = image.size(2), Y = kernels.size(1);
-  const int64_t S = max_shift, n = 2 * S + 1, chunks = (n + 15) / 16, Hp = H + 2 * S, Wp = W + 16 * chunks;
+  const int64_t S = max_shift, n = 2 * S + 1, chunks = (n + kLanes - 1) / kLanes, Hp = H + 2 * S,
+                Wp = W + kLanes * chunks;
   auto padded = at::zeros({B, Hp, Wp}, image.options().dtype(at::kByte));
   padded.narrow(1, S, H).narrow(2, S, W).copy_(image);
   auto k = kernels.contiguous();
@@ -94,8 +99,6 @@ at::Tensor shift_overlap_cpu(const at::Tensor& image, const at::Tensor& kernels,
       switch (chunks) {
         case 1: count_rows<1>(pb, at_cell.data(), cells, n, Wp, ob); break;
         case 2: count_rows<2>(pb, at_cell.data(), cells, n, Wp, ob); break;
-        case 3: count_rows<3>(pb, at_cell.data(), cells, n, Wp, ob); break;
-        case 4: count_rows<4>(pb, at_cell.data(), cells, n, Wp, ob); break;
         default: count_rows_any(pb, at_cell.data(), cells, n, Wp, ob);
       }
 #else
