@@ -17,6 +17,7 @@ implementations:
 | ``scan_rings`` | ``reference.scan_rings`` | C++ kernel (one sequential pass) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``group_median`` | ``reference.group_median`` | C++/OpenMP kernel (a counting sort, then a selection per group) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``range_columns`` | ``reference.range_columns`` | C++/OpenMP kernel (one pass) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
+| ``zero_rows`` | ``reference.zero_rows`` | C++/OpenMP kernel (branch-free, differentiable) | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``cell_lowest_z``, ``cell_plane_sums`` | ``reference.ground_cells`` | C++/OpenMP kernels | none (the reference runs) | ``None``, ``"reference"``, ``"cpu"`` |
 | ``gather_points`` | none (the op is plain PyTorch) | none | none | none |
 
@@ -43,6 +44,7 @@ from .shift_overlap import shift_overlap
 from .slot_max import slot_max
 from .window_moments import window_moments
 from .window_select_k import window_select_k
+from .zero_rows import zero_rows
 
 __all__ = [
     "BACKENDS",
@@ -68,4 +70,5 @@ __all__ = [
     "slot_max",
     "window_moments",
     "window_select_k",
+    "zero_rows",
 ]

@@ -72,6 +72,7 @@ _EXTENSIONS: dict[str, dict] = {
             "scan_rings/scan_rings_cpu.cpp",
             "group_median/group_median_cpu.cpp",
             "range_columns/range_columns_cpu.cpp",
+            "zero_rows/zero_rows_cpu.cpp",
         ],
         # no FP contraction: the kernels must round exactly like the reference
         "extra_cflags": ["-O3", "-fopenmp", "-ffp-contract=off"],

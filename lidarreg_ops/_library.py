@@ -41,6 +41,7 @@ LIB.define(
 )
 LIB.define("scan_rings(Tensor az, Tensor elev, float max_jump, int reach) -> (Tensor, Tensor)")
 LIB.define("group_median(Tensor values, Tensor groups, int num_groups) -> (Tensor, Tensor)")
+LIB.define("zero_rows(Tensor x, Tensor mask) -> Tensor")
 LIB.define(
     "range_columns(Tensor x, Tensor finite, Tensor az, Tensor elev, int width, float min_range, float max_range) "
     "-> (Tensor, Tensor, Tensor, Tensor)"
@@ -133,6 +134,11 @@ def _range_columns_fake(x, finite, az, elev, width, min_range, max_range):
     n = x.shape[1]
     return (x.new_empty((n,), dtype=torch.float32), x.new_empty((n,), dtype=torch.long),
             x.new_empty((n,), dtype=torch.int8), x.new_empty((n,)))
+
+
+@torch.library.register_fake("lidarreg::zero_rows")
+def _zero_rows_fake(x, mask):
+    return torch.empty_like(x, memory_format=torch.contiguous_format)
 
 
 @torch.library.register_fake("lidarreg::scan_rings")

@@ -10,6 +10,7 @@ from einops import rearrange
 from torch import Tensor, nn
 
 from ..layers.embedding import KernelPatchEmbedding
+from ..layers.helpers import zero_invalid
 from ..layers.pyramid import PyramidLevel
 from ..layers.swin import PatchMerging, PointSwinStage
 from .base import Backbone
@@ -103,4 +104,4 @@ def _masked_pool(feat: Tensor, mask: Tensor, xyz: Tensor, stride: tuple[int, int
     if pad_h or pad_w:
         f = F.pad(f, (0, 0, 0, pad_w, 0, pad_h), value=float("-inf"))
     f = rearrange(f, "b (h sh) (w sw) c -> b h w (sh sw) c", sh=sh, sw=sw).amax(-2)
-    return torch.where(valid[..., None], f, torch.zeros((), dtype=f.dtype, device=f.device)), valid, pts
+    return zero_invalid(f, valid), valid, pts

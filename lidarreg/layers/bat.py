@@ -488,7 +488,6 @@ class BijectiveAssociation(nn.Module):
                 x = self.cross_blocks[i](x, mask, torch.cat([x[B:], x[:B]]), other_mask)
         s, t = x[:B], x[B:]
 
-        src_xyz = torch.where(src_mask.unsqueeze(-1), src_xyz, torch.zeros((), dtype=src_xyz.dtype, device=src_xyz.device))
-        tgt_xyz = torch.where(tgt_mask.unsqueeze(-1), tgt_xyz, torch.zeros((), dtype=tgt_xyz.dtype, device=tgt_xyz.device))
+        src_xyz, tgt_xyz = zero_invalid(src_xyz, src_mask), zero_invalid(tgt_xyz, tgt_mask)
         fe = self.gather(*flatten_image(src_xyz, s, src_mask), *flatten_image(tgt_xyz, t, tgt_mask))
         return BATOutput(fe=fe, src=s, tgt=t, src_mask=src_mask, tgt_mask=tgt_mask, src_xyz=src_xyz, tgt_xyz=tgt_xyz)

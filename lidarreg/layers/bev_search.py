@@ -377,11 +377,21 @@ def _for_both(fn, src: Tensor, src_mask: Tensor, tgt: Tensor, tgt_mask: Tensor):
     returns a tensor or a named tuple of tensors, batch first."""
     if src.shape != tgt.shape:
         return fn(src, src_mask), fn(tgt, tgt_mask)
-    out = fn(torch.cat([src, tgt]), torch.cat([src_mask, tgt_mask]))
+    out = fn(_joined(src, tgt), _joined(src_mask, tgt_mask))
     B = src.shape[0]
     if isinstance(out, tuple):
         return type(out)(*(v[:B] for v in out)), type(out)(*(v[B:] for v in out))
     return out[:B], out[B:]
+
+
+def _joined(a: Tensor, b: Tensor) -> Tensor:
+    """``torch.cat([a, b])`` of two batches of one shape; a view, without a copy, where ``b``
+    follows ``a`` in memory (the halves of one padded batch, as ``pad_clouds`` gives them)."""
+    if (a.is_contiguous() and b.is_contiguous() and a.dtype == b.dtype and a.device == b.device
+            and a.untyped_storage().data_ptr() == b.untyped_storage().data_ptr()
+            and b.storage_offset() == a.storage_offset() + a.numel()):
+        return a.as_strided((a.shape[0] + b.shape[0], *a.shape[1:]), a.stride())
+    return torch.cat([a, b])
 
 
 def _levelled_pose(psi: Tensor, shift: Tensor, src_level: Tensor, tgt_level: Tensor,

@@ -24,7 +24,7 @@ from lidarreg_ops import gather_points, neighbour_mlp_max, window_select_k
 
 from .checks import check_mask, check_tensor, to_pair
 from .masks import mask_from_xyz
-from .helpers import SharedMLP
+from .helpers import SharedMLP, zero_invalid
 
 __all__ = ["KernelPatchEmbedding"]
 
@@ -169,9 +169,8 @@ class KernelPatchEmbedding(nn.Module):
         elif features is not None:
             raise ValueError("features were given but the layer was built with in_features=0")
 
-        m = mask.unsqueeze(-1)
         # invalid pixels hold exactly 0 for the search, whatever the caller put there
-        ref = torch.where(m, xyz, torch.zeros((), dtype=xyz.dtype, device=xyz.device))
+        ref = zero_invalid(xyz, mask)
         sh, sw = self.stride
         center_mask = mask[:, ::sh, ::sw]
         center_xyz = ref[:, ::sh, ::sw]
@@ -195,7 +194,7 @@ class KernelPatchEmbedding(nn.Module):
         idx = idx.masked_fill(~center_mask.unsqueeze(-1), -1)  # (B, h, w, k)
         points = rearrange(ref, "b h w c -> b (h w) c")
         if self.in_features > 0:
-            feats = torch.where(m, features, torch.zeros((), dtype=features.dtype, device=features.device))
+            feats = zero_invalid(features, mask)
             points = torch.cat([points, rearrange(feats, "b h w c -> b (h w) c").to(ref.dtype)], -1)
         if self.fused:
             # Linear + ReLU layers: the fused op (no (B, h, w, k, C) activations in memory)

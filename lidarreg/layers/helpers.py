@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lidarreg_ops import gather_points, knn_points
+from lidarreg_ops import gather_points, knn_points, zero_rows
 
 __all__ = [
     "ValidRows",
@@ -160,7 +160,10 @@ def make_mlp(in_channels: int, widths: Sequence[int], *, last_activation: bool =
 
 
 def zero_invalid(x: Tensor, mask: Tensor) -> Tensor:
-    """``x`` (..., C) with exact zeros where ``mask`` (...) is False (NaN-safe: a select, not a product)."""
+    """``x`` (..., C) with exact zeros where ``mask`` (...) is False (NaN-safe: a select, not a
+    product; :func:`lidarreg_ops.zero_rows`, or ``torch.where`` for a mask that broadcasts)."""
+    if mask.shape == x.shape[:-1]:
+        return zero_rows(x, mask)
     return torch.where(mask.unsqueeze(-1), x, torch.zeros((), dtype=x.dtype, device=x.device))
 
 

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from lidarreg_ops import group_median, range_columns, range_scatter, scan_rings
+from lidarreg_ops import group_median, range_columns, range_scatter, scan_rings, zero_rows
 
 from ..sensors import ROW_MODES, Sensor, get_sensor
 from .range_image import ProjectionStats, RangeImage
@@ -445,9 +445,11 @@ class RangeProjection(nn.Module):
         cell, key = (cells[0], keys[0]) if B == 1 else (torch.cat(cells), torch.cat(keys))
         winner = range_scatter(cell, key, B * H * W, backend=self.backend)  # (-1: no point)
         filled = winner >= 0
-        # the points and one zero row that the empty pixels read
-        table = torch.cat([p.to(dtype) for p in clouds] + [torch.zeros(1, ncol, dtype=dtype, device=device)])
-        gathered = table.index_select(0, torch.where(filled, winner, table.shape[0] - 1))
+        if B == 1 and clouds[0].shape[0]:  # the winners read from the points themselves, empty pixels zeroed
+            gathered = zero_rows(clouds[0].to(dtype).index_select(0, winner.clamp(min=0)), filled)
+        else:  # the points and one zero row that the empty pixels read
+            table = torch.cat([p.to(dtype) for p in clouds] + [torch.zeros(1, ncol, dtype=dtype, device=device)])
+            gathered = table.index_select(0, torch.where(filled, winner, table.shape[0] - 1))
         if B == 1:
             index = winner.view(1, H * W)
         else:
