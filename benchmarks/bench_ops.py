@@ -103,20 +103,31 @@ def main() -> int:
         backends.append("cuda")
 
     results = []
+
+    def by_backend(op: str, case: str, call, kernels=("reference", "cpu")) -> dict:
+        """``call(backend)`` timed for each backend (``kernels``; None: all), its rows added to
+        ``results``; the outputs by backend."""
+        base, outs = None, {}
+        for be in [b for b in backends if kernels is None or b in kernels]:
+            fn = lambda be=be: call(be)  # noqa: E731
+            ms = median_ms(fn, device, repeat=args.repeat)
+            base = ms if be == "reference" else base
+            outs[be] = fn()
+            results.append(dict(op=op, case=case, backend=be, ms=ms, speedup=base / ms,
+                                peak_mib=peak_memory_mib(fn, device)))
+        return outs
+
+    def identical(outs: dict, same=None) -> None:
+        """Marks the last row: every backend's output equals the reference's (all tensors of a tuple)."""
+        same = same or (lambda a, b: all(torch.equal(x, y) for x, y in zip(a, b)) if isinstance(a, tuple)
+                        else torch.equal(a, b))
+        results[-1]["identical"] = all(same(o, outs["reference"]) for o in outs.values())
+
     for name, kw in cases(torch.device("cpu")):
         kw = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in kw.items()}
-        base = None
-        outs = {}
-        for be in backends:
-            fn = lambda: lidarreg_ops.window_select_k(backend=be, **kw)  # noqa: E731
-            ms = median_ms(fn, device, repeat=args.repeat)
-            mem = peak_memory_mib(fn, device)
-            outs[be] = fn()
-            base = ms if be == "reference" else base
-            results.append(dict(op="window_select_k", case=name, backend=be, ms=ms, speedup=base / ms, peak_mib=mem))
-        same = all(torch.equal(outs[b][0], outs["reference"][0]) and torch.equal(outs[b][1], outs["reference"][1])
-                   for b in outs)
-        results[-1]["identical"] = same
+        outs = by_backend("window_select_k", name, lambda be, kw=kw: lidarreg_ops.window_select_k(backend=be, **kw),
+                          kernels=None)
+        identical(outs)
 
     # neighbour_mlp_max: the patch embedding's MLP (3 -> 8 -> 8 -> 16) and max over the 32 neighbours
     # window_select_k picks for the 16 x 224 centres of scan 0 (the first case above)
@@ -129,14 +140,8 @@ def main() -> int:
     widths = (3, 8, 8, 16)
     nw = [(torch.randn(o, i, generator=gen) / i ** 0.5).to(device) for i, o in zip(widths[:-1], widths[1:])]
     nb = [(0.1 * torch.randn(o, generator=gen)).to(device) for o in widths[1:]]
-    base, outs = None, {}
-    for be in [b for b in backends if b in ("reference", "cpu")]:
-        fn = lambda be=be: lidarreg_ops.neighbour_mlp_max(npts, ncen, nidx, nw, nb, backend=be)  # noqa: E731
-        ms = median_ms(fn, device, repeat=args.repeat)
-        base = ms if be == "reference" else base
-        outs[be] = fn()
-        results.append(dict(op="neighbour_mlp_max", case=f"{ncen.shape[1]} centres x {nidx.shape[2]} neighbours, "
-                            "MLP 3-8-8-16", backend=be, ms=ms, speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
+    outs = by_backend("neighbour_mlp_max", f"{ncen.shape[1]} centres x {nidx.shape[2]} neighbours, MLP 3-8-8-16",
+                      lambda be: lidarreg_ops.neighbour_mlp_max(npts, ncen, nidx, nw, nb, backend=be))
     # (the reference's products run in MKL's summation order, the kernel's in the inputs' order)
     results[-1]["max_abs_diff"] = max(float((o - outs["reference"]).abs().max()) for o in outs.values())
 
@@ -145,39 +150,22 @@ def main() -> int:
     pix = lidarreg.RangeProjection("hdl64", rows="elevation").pixel_coords(pts)
     cell = torch.where(pix[:, 0] >= 0, pix[:, 0] * 1792 + pix[:, 1], -1).to(device)
     key = (pts[:, :3].double() ** 2).sum(1).float().to(device)
-    base = None
-    for be in backends:
-        fn = lambda: lidarreg_ops.range_scatter(cell, key, 64 * 1792, backend=be)  # noqa: E731
-        ms = median_ms(fn, device, repeat=args.repeat)
-        base = ms if be == "reference" else base
-        results.append(dict(op="range_scatter", case=f"{pts.shape[0]} points -> 64x1792", backend=be, ms=ms,
-                            speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
+    by_backend("range_scatter", f"{pts.shape[0]} points -> 64x1792",
+               lambda be: lidarreg_ops.range_scatter(cell, key, 64 * 1792, backend=be), kernels=None)
 
     # rotate_cells: scan 0's structure map turned by 240 yaws, as the BEV search turns it
     cells, image = (m.to(device) for m in structure_maps())
     psi = torch.arange(240)[None] * (2 * torch.pi / 240)
     cos, sin = psi.cos().to(device), psi.sin().to(device)
-    outs = {}
-    for be in [b for b in backends if b in ("reference", "cpu")]:
-        fn = lambda: lidarreg_ops.rotate_cells(cells, cos, sin, backend=be)  # noqa: E731
-        ms = median_ms(fn, device, repeat=args.repeat)
-        base = ms if be == "reference" else base
-        outs[be] = fn()
-        results.append(dict(op="rotate_cells", case=f"80x80 map, {int(cells.sum())} cells, 240 yaws", backend=be,
-                            ms=ms, speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
-    results[-1]["identical"] = all(torch.equal(o, outs["reference"]) for o in outs.values())
+    outs = by_backend("rotate_cells", f"80x80 map, {int(cells.sum())} cells, 240 yaws",
+                      lambda be: lidarreg_ops.rotate_cells(cells, cos, sin, backend=be))
+    identical(outs)
 
     # shift_overlap: those 240 turned maps against scan 5's
     kernels = outs["reference"]
-    outs = {}
-    for be in [b for b in backends if b in ("reference", "cpu")]:
-        fn = lambda: lidarreg_ops.shift_overlap(image, kernels, 16, backend=be)  # noqa: E731
-        ms = median_ms(fn, device, repeat=args.repeat)
-        base = ms if be == "reference" else base
-        outs[be] = fn()
-        results.append(dict(op="shift_overlap", case=f"80x80 maps, 240 yaws, {int(kernels.sum()) // 240} cells, S=16",
-                            backend=be, ms=ms, speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
-    results[-1]["identical"] = all(torch.equal(o, outs["reference"]) for o in outs.values())
+    outs = by_backend("shift_overlap", f"80x80 maps, 240 yaws, {int(kernels.sum()) // 240} cells, S=16",
+                      lambda be: lidarreg_ops.shift_overlap(image, kernels, 16, backend=be))
+    identical(outs)
 
     # slot_max: the finest set upconv's (13019, 8, 64) neighbourhoods (three slots repeat the
     # first, as the upconv pads), forward and backward, against torch.max
@@ -185,33 +173,21 @@ def main() -> int:
     x = torch.randn(13019, 8, 64, generator=g)
     x[:, 5:] = x[:, :1]
     x, w = x.to(device), torch.randn(13019, 64, generator=g).to(device)
-    base, outs = None, {}
-    for be in [b for b in backends if b in ("reference", "cpu")]:
-        def fn(be=be):
-            xx = x.clone().requires_grad_()
-            (lidarreg_ops.slot_max(xx, backend=be)[0] * w).sum().backward()
-            return xx.grad
-        ms = median_ms(fn, device, repeat=args.repeat)
-        base = ms if be == "reference" else base
-        outs[be] = fn()
-        results.append(dict(op="slot_max", case="(13019, 8, 64), forward + backward", backend=be, ms=ms,
-                            speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
-    results[-1]["identical"] = all(torch.equal(o, outs["reference"]) for o in outs.values())
+
+    def slot_max_step(be):
+        xx = x.clone().requires_grad_()
+        (lidarreg_ops.slot_max(xx, backend=be)[0] * w).sum().backward()
+        return xx.grad
+
+    identical(by_backend("slot_max", "(13019, 8, 64), forward + backward", slot_max_step))
 
     # cell_height_span: the structure maps of a pair (the search's and the confidence's)
     scans = [torch.from_numpy(kitti_scan(f)[:, :3]) for f in (0, 5)]
     n = min(s.shape[0] for s in scans)
     pair = torch.stack([s[:n] for s in scans]).to(device)
     pmask = torch.ones(pair.shape[:2], dtype=torch.bool, device=device)
-    base, outs = None, {}
-    for be in [b for b in backends if b in ("reference", "cpu")]:
-        fn = lambda be=be: lidarreg_ops.cell_height_span(pair, pmask, 1.0, 40.0, backend=be)  # noqa: E731
-        ms = median_ms(fn, device, repeat=args.repeat)
-        base = ms if be == "reference" else base
-        outs[be] = fn()
-        results.append(dict(op="cell_height_span", case=f"2 x {n} points -> 80x80 cells", backend=be, ms=ms,
-                            speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
-    results[-1]["identical"] = all(torch.equal(o, outs["reference"]) for o in outs.values())
+    identical(by_backend("cell_height_span", f"2 x {n} points -> 80x80 cells",
+                         lambda be: lidarreg_ops.cell_height_span(pair, pmask, 1.0, 40.0, backend=be)))
 
     # cell_lowest_z, cell_plane_sums: the passes of the ground plane over a pair
     coef = torch.tensor([[0.0, 0.0, -1.73]] * 2, device=device)
@@ -219,16 +195,7 @@ def main() -> int:
     for op, call in (("cell_lowest_z", lambda be: lidarreg_ops.cell_lowest_z(pair, pmask, **ring, backend=be)),
                      ("cell_plane_sums", lambda be: lidarreg_ops.cell_plane_sums(pair, pmask, coef, **ring, band=0.1,
                                                                                  backend=be))):
-        base, outs = None, {}
-        for be in [b for b in backends if b in ("reference", "cpu")]:
-            fn = lambda be=be, call=call: call(be)  # noqa: E731
-            ms = median_ms(fn, device, repeat=args.repeat)
-            base = ms if be == "reference" else base
-            outs[be] = fn()
-            results.append(dict(op=op, case=f"2 x {n} points -> 40x40 cells of the 2-20 m ring", backend=be, ms=ms,
-                                speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
-        same = (lambda a, b: all(torch.equal(x, y) for x, y in zip(a, b))) if op == "cell_plane_sums" else torch.equal
-        results[-1]["identical"] = all(same(o, outs["reference"]) for o in outs.values())
+        identical(by_backend(op, f"2 x {n} points -> 40x40 cells of the 2-20 m ring", call))
 
     # scan_rings: the lasers of scan 0 from the order of its points
     from lidarreg.layers.projection import _MAX_JUMP, _scan_angles
@@ -236,16 +203,8 @@ def main() -> int:
     x, finite, az, elev = _scan_angles(torch.from_numpy(kitti_scan(0)[:, :3]))
     sel = (finite & ((x[0] != 0) | (x[1] != 0))).nonzero().squeeze(1)
     az, elev = az[sel].to(device), elev[sel].to(device)
-    base, outs = None, {}
-    for be in [b for b in backends if b in ("reference", "cpu")]:
-        fn = lambda be=be: lidarreg_ops.scan_rings(az, elev, max_jump=_MAX_JUMP, backend=be)  # noqa: E731
-        ms = median_ms(fn, device, repeat=args.repeat)
-        base = ms if be == "reference" else base
-        outs[be] = fn()
-        results.append(dict(op="scan_rings", case=f"{az.numel()} points of a KITTI scan -> 64 lasers", backend=be,
-                            ms=ms, speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
-    results[-1]["identical"] = all(torch.equal(o[0], outs["reference"][0]) and torch.equal(o[1], outs["reference"][1])
-                                   for o in outs.values())
+    identical(by_backend("scan_rings", f"{az.numel()} points of a KITTI scan -> 64 lasers",
+                         lambda be: lidarreg_ops.scan_rings(az, elev, max_jump=_MAX_JUMP, backend=be)))
 
     # range_columns and group_median: the per-point pass of RangeProjection and its row order
     # (the median elevation of each laser) on scan 0
@@ -263,16 +222,7 @@ def main() -> int:
                    ("group_median", f"{ring.numel()} elevations of a KITTI scan, 64 lasers",
                     lambda be: lidarreg_ops.group_median(elev_deg, ring, backend=be)))
     for op, case, call in point_cases:
-        base, outs = None, {}
-        for be in [b for b in backends if b in ("reference", "cpu")]:
-            fn = lambda be=be, call=call: call(be)  # noqa: E731
-            ms = median_ms(fn, device, repeat=args.repeat)
-            base = ms if be == "reference" else base
-            outs[be] = fn()
-            results.append(dict(op=op, case=case, backend=be, ms=ms, speedup=base / ms,
-                                peak_mib=peak_memory_mib(fn, device)))
-        results[-1]["identical"] = all(all(torch.equal(a, b) for a, b in zip(o, outs["reference"]))
-                                       for o in outs.values())
+        identical(by_backend(op, case, call))
 
     # window_moments: the plane fits of block_planes at levels 0 and 1 of a 64 x 1792 scan
     img = lidarreg.RangeProjection("hdl64")([torch.from_numpy(kitti_scan(0)[:, :3])])
@@ -280,18 +230,12 @@ def main() -> int:
         centres = img.xyz[:, ::sh, ::sw].contiguous().to(device)
         wargs = block_windows(tuple(img.mask.shape[1:]), tuple(centres.shape[1:3]))
         xyz, msk = img.xyz.to(device), img.mask.to(device)
-        base, outs = None, {}
-        for be in [b for b in backends if b in ("reference", "cpu")]:
-            fn = lambda be=be: lidarreg_ops.window_moments(xyz, msk, centres, radius, backend=be, **wargs)  # noqa: E731
-            ms = median_ms(fn, device, repeat=args.repeat)
-            base = ms if be == "reference" else base
-            outs[be] = fn()
-            results.append(dict(op="window_moments", case=f"{centres.shape[1]}x{centres.shape[2]} centres, "
-                                f"{wargs['window'][0]}x{wargs['window'][1]} windows", backend=be, ms=ms,
-                                speedup=base / ms, peak_mib=peak_memory_mib(fn, device)))
-        results[-1]["identical"] = all(torch.equal(o[0], outs["reference"][0]) and torch.equal(o[3], outs["reference"][3])
-                                       and torch.allclose(o[2], outs["reference"][2], rtol=0, atol=1e-9)
-                                       for o in outs.values())
+        outs = by_backend("window_moments", f"{centres.shape[1]}x{centres.shape[2]} centres, "
+                          f"{wargs['window'][0]}x{wargs['window'][1]} windows",
+                          lambda be, centres=centres, wargs=wargs, radius=radius: lidarreg_ops.window_moments(
+                              xyz, msk, centres, radius, backend=be, **wargs))
+        identical(outs, lambda a, b: torch.equal(a[0], b[0]) and torch.equal(a[3], b[3])
+                  and torch.allclose(a[2], b[2], rtol=0, atol=1e-9))
 
     # gather_points vs a copy of the same bytes: the bound for any gather kernel
     feats = torch.randn(1, 3584, 64, device=device)

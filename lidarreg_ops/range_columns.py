@@ -36,7 +36,8 @@ def range_columns(x: torch.Tensor, finite: torch.Tensor, az: torch.Tensor, elev:
     Args:
         x: (3, N) float64 coordinates as rows (zeroed where not finite).
         finite: (N,) bool: the point's coordinates are all finite.
-        az, elev: (N,) float64 azimuth ``atan2(y, x)`` and elevation (radians).
+        az, elev: (N,) float64 azimuth ``atan2(y, x)`` and elevation (radians), finite (the
+            angles of finite coordinates; the kernel gives a non-finite azimuth column 0).
         width: W, the image's columns (> 0).
         min_range, max_range: metres.
         backend: ``None`` (the C++ kernel for CPU inputs, else the reference), ``"reference"``
