@@ -112,9 +112,11 @@ class RegFormerConfig:
     bev_far_candidates: int = 6
     bev_far_judge: str = "overlap"
     """How the far search chooses among its candidates and the first search's result:
-    ``overlap`` (the most structure laid onto itself) or ``confidence`` (the best-scored by the
+    ``overlap`` (the most structure laid onto itself), ``confidence`` (the best-scored by the
     network's :class:`lidarreg.layers.confidence.PoseConfidence`: the placement without a rival;
-    ``BEVPoseSearch(judge=...)``)."""
+    ``BEVPoseSearch(judge=...)``) or ``free_space`` (the confidence decides the retry, and
+    :class:`lidarreg.layers.free_space.FreeSpaceCheck` chooses: the placement that puts the least
+    structure where the target saw free space; ``BEVPoseSearch(pick=...)``)."""
     head_mlp: tuple[int, ...] = (128, 64)
     refine_windows: tuple[tuple[int, int], ...] = ((11, 41), (7, 25), (5, 15))
     refine_k_target: tuple[int, ...] = (10, 6, 6)
@@ -198,11 +200,11 @@ class RegFormerConfig:
             raise ValueError(f"bev_tilt must be 'ground' or 'given', got {self.bev_tilt!r}")
         if self.refine_fallback_margin is not None and not (0.0 <= self.refine_fallback_margin <= 1.0):
             raise ValueError(f"refine_fallback_margin must be None or in [0, 1], got {self.refine_fallback_margin!r}")
-        if self.bev_far_judge not in ("overlap", "confidence"):
-            raise ValueError(f"bev_far_judge must be 'overlap' or 'confidence', got {self.bev_far_judge!r}")
-        if self.bev_retry_confidence and self.bev_far_judge != "confidence":
-            raise ValueError(f"bev_retry_confidence={self.bev_retry_confidence} needs bev_far_judge='confidence' "
-                             f"(the confidence scores the first search's pose), got {self.bev_far_judge!r}")
+        if self.bev_far_judge not in ("overlap", "confidence", "free_space"):
+            raise ValueError(f"bev_far_judge must be 'overlap', 'confidence' or 'free_space', got {self.bev_far_judge!r}")
+        if self.bev_retry_confidence and self.bev_far_judge == "overlap":
+            raise ValueError(f"bev_retry_confidence={self.bev_retry_confidence} needs bev_far_judge='confidence' or "
+                             f"'free_space' (the confidence scores the first search's pose), got {self.bev_far_judge!r}")
         if self.rows not in (None, "elevation", "ring"):
             raise ValueError(f"rows must be None, 'elevation' or 'ring', got {self.rows!r}")
         for name in ("backbone_kwargs", "association_kwargs"):

@@ -25,6 +25,7 @@ from lidarreg.layers import (BEVPoseSearch, FeatureOT, PoseHead, ProcrustesPoseH
                              RangeProjection, RegistrationLoss, log_sinkhorn, soft_correspondences)
 from lidarreg.layers.bev_search import pad_clouds
 from lidarreg.layers.confidence import PoseConfidence
+from lidarreg.layers.free_space import FreeSpaceCheck
 from lidarreg.models import ModelSpec, RegistrationModel, RegistrationOutput, model_spec
 
 from .configs import RegFormerConfig
@@ -74,8 +75,10 @@ class RegFormer(RegistrationModel, nn.Module):
                           min_height=c.bev_min_height, tilt=c.bev_tilt, far_shift=c.bev_far_shift,
                           far_cell=c.bev_far_cell, far_extent=c.bev_far_extent, retry_below=c.bev_retry_below,
                           far_candidates=c.bev_far_candidates,
-                          judge=self.confidence if c.bev_far_judge == "confidence" else None,
-                          retry_confidence=c.bev_retry_confidence)
+                          judge=self.confidence if c.bev_far_judge in ("confidence", "free_space") else None,
+                          retry_confidence=c.bev_retry_confidence,
+                          pick=(FreeSpaceCheck(cell=c.bev_cell, extent=c.bev_extent, min_height=c.bev_min_height)
+                                if c.bev_far_judge == "free_space" else None))
             if c.coarse_pose == "bev_search" else None
         )
         self.refiner = PWCPoseRefiner(

@@ -22,6 +22,8 @@ module                    holds
 ``pose``                  :class:`PoseHead` (pose regression)
 ``procrustes``            :class:`ProcrustesPoseHead` (pose from soft correspondences)
 ``bev_search``            :class:`BEVPoseSearch` (coarse pose from BEV structure and the ground)
+``confidence``            ``PoseConfidence`` (a score of every pose: the structure it lays, its rivals)
+``free_space``            ``FreeSpaceCheck`` (candidate poses against the target's seen free space)
 ``ground``                :func:`ground_plane` (a scan's ground plane), :func:`level_rotation`
 ``refinement``            :class:`PWCPoseRefiner` and its set upconv
 ``loss``                  :class:`RegistrationLoss`

@@ -169,6 +169,9 @@ class BEVPoseSearch(nn.Module):
             ``judge(src_xyz, src_mask, tgt_xyz, tgt_mask, transforms (B, K, 4, 4)) -> (B, K)``
             (e.g. :class:`lidarreg.layers.confidence.PoseConfidence`: the placement without a
             rival), and the best-scored is taken.
+        pick: a module of the judge's signature that chooses among the candidates instead of the
+            judge (which then only decides the retry), e.g.
+            :class:`lidarreg.layers.free_space.FreeSpaceCheck`; None: the judge chooses.
 
     ``forward(src_xyz (B, N, 3), src_mask (B, N), tgt_xyz (B, M, 3), tgt_mask (B, M), q (B, 4))``
     returns a :class:`BEVSearchOutput` ``(q (B, 4), t (B, 3), score (B,))`` such that
@@ -182,11 +185,13 @@ class BEVPoseSearch(nn.Module):
                  yaw_range_deg: float = 180.0, yaw_step_deg: float = 1.5, min_height: float = 0.3,
                  tilt: str = "ground", far_shift: float = 0.0, far_cell: float = 2.0, far_extent: float = 60.0,
                  retry_below: float = 0.5, far_candidates: int = 6, judge: nn.Module | None = None,
-                 retry_confidence: float = 0.0) -> None:
+                 retry_confidence: float = 0.0, pick: nn.Module | None = None) -> None:
         super().__init__()
-        if judge is not None and not callable(judge):
-            raise TypeError(f"BEVPoseSearch: judge must be None or a module scoring poses, got {type(judge).__name__}")
+        for name, m in (("judge", judge), ("pick", pick)):
+            if m is not None and not callable(m):
+                raise TypeError(f"BEVPoseSearch: {name} must be None or a module scoring poses, got {type(m).__name__}")
         self.judge = judge
+        self.pick = pick
         if not 0.0 <= retry_confidence <= 1.0:
             raise ValueError(f"BEVPoseSearch: retry_confidence must be in [0, 1], got {retry_confidence}")
         if retry_confidence > 0 and judge is None:
@@ -325,28 +330,29 @@ class BEVPoseSearch(nn.Module):
         psi, shift, best = found.psi, found.shift, found.best
         if self.far_shift_cells:
 
-            def judged(idx: Tensor, psi: Tensor, shift: Tensor) -> Tensor:
-                """The judge's scores of (n, K) placements of the pairs ``idx`` (n,) -> (n, K)."""
+            def judged(idx: Tensor, psi: Tensor, shift: Tensor, judge: nn.Module) -> Tensor:
+                """A judge's scores of (n, K) placements of the pairs ``idx`` (n,) -> (n, K)."""
                 n, K = psi.shape
                 rep = lambda x: x[idx].repeat_interleave(K, 0)  # noqa: E731
                 T = _transform(*_levelled_pose(psi.reshape(-1), shift.reshape(-1, 2), rep(src_level), rep(tgt_level),
                                                rep(height)))
-                return self.judge(src_xyz[idx].float(), src_mask[idx], tgt_xyz[idx].float(), tgt_mask[idx],
-                                  T.view(n, K, 4, 4))
+                return judge(src_xyz[idx].float(), src_mask[idx], tgt_xyz[idx].float(), tgt_mask[idx],
+                             T.view(n, K, 4, 4))
 
             unsure = found.normalised < self.retry_below
             if self.retry_confidence > 0 and not bool(unsure.all()):
                 sure = (~unsure).nonzero().squeeze(1)
-                unsure[sure] = judged(sure, psi[sure, None], shift[sure, None])[:, 0] < self.retry_confidence
+                unsure[sure] = judged(sure, psi[sure, None], shift[sure, None], self.judge)[:, 0] < self.retry_confidence
             unsure = unsure.nonzero().squeeze(1)
             if unsure.numel():
                 far = self._far(smap[unsure], tmap[unsure], yaw[unsure])  # (U, K)
                 # the candidates: the first search's placement, then the far search's
                 cand = _Placement(*(torch.cat([a[unsure, None], b], 1) for a, b in zip(found, far)))  # (U, K + 1)
-                if self.judge is None:  # the most structure laid onto itself (the first search on a tie)
+                chooser = self.pick if self.pick is not None else self.judge
+                if chooser is None:  # the most structure laid onto itself (the first search on a tie)
                     pick = cand.normalised.argmax(1)
                 else:
-                    pick = judged(unsure, cand.psi, cand.shift).argmax(1)
+                    pick = judged(unsure, cand.psi, cand.shift, chooser).argmax(1)
                 u = torch.arange(unsure.numel(), device=pick.device)
                 psi, shift, best = psi.clone(), shift.clone(), best.clone()
                 psi[unsure], shift[unsure], best[unsure] = cand.psi[u, pick], cand.shift[u, pick], cand.best[u, pick]

@@ -1,0 +1,99 @@
+"""Free-space check of candidate poses: does the moved source put structure where the target saw through?
+
+A wrong placement of two scans that share little (tens of metres apart, across a turn) can lay
+as much upright structure onto the target's as the right one: streets look alike. It differs in
+what it puts where the target's lasers passed: the target saw free space up to its farthest
+return in every direction, and a wrong placement sets source structure there. The check counts,
+for each candidate source -> target pose, the structure cells of the moved source that lie on
+the target's (``overlap``) and those that lie nearer the target's sensor than its farthest
+return in their direction, less a margin (``violations``: a cell on the target's own structure
+counts too where the target saw farther beside it), and scores
+``overlap / (overlap + violations + 1)``.
+
+On the far-search candidates of pairs 20-40 m apart of three calibration drives it picks a right
+placement for all 87 pairs that have one, where the confidence (the placement without a rival)
+picks 78 (docs/bev_search.md, "The free-space pick"). ``BEVPoseSearch(pick=FreeSpaceCheck())``
+and ``bev_far_judge = "free_space"`` in the recipes use it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from .bev_search import bev_structure_map
+from .checks import check_cloud_pair
+
+__all__ = ["FreeSpaceCheck"]
+
+
+class FreeSpaceCheck(nn.Module):
+    """Scores of candidate poses by the structure they lay onto the target against the
+    structure they put into the target's seen free space (see the module docstring).
+
+    Args:
+        cell, extent, min_height: of the structure maps (:func:`bev_structure_map`; the BEV
+            search's: 1 m cells over ``[-40, 40)`` m, 0.3 m of vertical span).
+        bins: azimuth bins of the target's free range (the farthest return in each).
+        margin: metres a structure cell must lie nearer than the free range to violate it.
+
+    ``forward(src_xyz (B, N, 3), src_mask (B, N), tgt_xyz (B, M, 3), tgt_mask (B, M),
+    transforms (B, K, 4, 4))`` -> (B, K) scores in [0, 1); no gradient. The points are in
+    their sensors' frames (the target's sensor at its origin).
+    """
+
+    def __init__(self, cell: float = 1.0, extent: float = 40.0, min_height: float = 0.3, *, bins: int = 720,
+                 margin: float = 2.0) -> None:
+        super().__init__()
+        if cell <= 0 or extent <= 0 or bins < 1 or margin < 0:
+            raise ValueError(f"FreeSpaceCheck: cell, extent and bins must be positive and margin >= 0, got "
+                             f"cell={cell}, extent={extent}, bins={bins}, margin={margin}")
+        self.cell, self.extent, self.min_height = float(cell), float(extent), float(min_height)
+        self.bins, self.margin = int(bins), float(margin)
+        G = int(round(2 * extent / cell))
+        centre = (torch.arange(G, dtype=torch.float64) + 0.5) * cell - extent  # cell centres (m)
+        x, y = centre[:, None].expand(G, G), centre[None, :].expand(G, G)
+        self.register_buffer("cell_range", torch.hypot(x, y).float(), persistent=False)  # (G, G)
+        self.register_buffer("cell_bin", self._bin(torch.atan2(y, x)), persistent=False)  # (G, G) int64
+
+    def extra_repr(self) -> str:
+        return (f"cell={self.cell}, extent={self.extent}, min_height={self.min_height}, bins={self.bins}, "
+                f"margin={self.margin}")
+
+    def _bin(self, az: Tensor) -> Tensor:
+        return (torch.floor((az + math.pi) / (2 * math.pi) * self.bins).long()).remainder(self.bins)
+
+    def free_range(self, tgt_xyz: Tensor, tgt_mask: Tensor) -> Tensor:
+        """(B, M, 3), (B, M) -> (B, bins): the horizontal range of the target's farthest return
+        in each azimuth bin (0 where it has none)."""
+        x = tgt_xyz.detach().double()
+        r = torch.hypot(x[..., 0], x[..., 1])
+        r = torch.where(tgt_mask & torch.isfinite(r), r, 0.0)
+        b = self._bin(torch.atan2(x[..., 1], x[..., 0]).nan_to_num(0.0))
+        out = torch.zeros(x.shape[0], self.bins, dtype=torch.float64, device=x.device)
+        return out.scatter_reduce_(1, b, r, "amax").float()
+
+    @torch.no_grad()
+    def forward(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
+                transforms: Tensor) -> Tensor:
+        check_cloud_pair(src_xyz, src_mask, tgt_xyz, tgt_mask)
+        B = src_xyz.shape[0]
+        if transforms.ndim != 4 or transforms.shape[0] != B or transforms.shape[-2:] != (4, 4):
+            raise ValueError(f"transforms must be (B, K, 4, 4) with B = {B}, got {tuple(transforms.shape)}")
+        K = transforms.shape[1]
+        T = transforms.detach().float().reshape(B * K, 4, 4)
+        finite = torch.isfinite(T).flatten(1).all(1)
+        T = torch.where(finite[:, None, None], T, torch.eye(4, device=T.device).expand_as(T))
+        src = src_xyz.detach().float().repeat_interleave(K, 0)
+        moved = torch.baddbmm(T[:, None, :3, 3], src, T[:, :3, :3].transpose(1, 2))
+        kw = dict(cell=self.cell, extent=self.extent, min_height=self.min_height)
+        smap = bev_structure_map(moved, src_mask.repeat_interleave(K, 0), **kw) > 0  # (BK, G, G)
+        tmap = (bev_structure_map(tgt_xyz.detach().float(), tgt_mask, **kw) > 0).repeat_interleave(K, 0)
+        free = self.free_range(tgt_xyz, tgt_mask).repeat_interleave(K, 0)  # (BK, bins)
+        seen_free = self.cell_range < free[:, self.cell_bin.flatten()].view_as(smap) - self.margin
+        overlap = (smap & tmap).flatten(1).sum(1).float()
+        violations = (smap & seen_free).flatten(1).sum(1).float()
+        score = overlap / (overlap + violations + 1.0)
+        return torch.where(finite, score, torch.zeros_like(score)).view(B, K)

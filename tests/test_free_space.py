@@ -1,0 +1,90 @@
+"""FreeSpaceCheck: a right placement of a street scores high, the same street set into the
+target's seen free space scores low; batches, masks, non-finite poses and bad input; and the
+far search's pick in the recipe's config."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from lidarreg.layers.free_space import FreeSpaceCheck
+
+
+def _street(seed: int = 0) -> torch.Tensor:
+    """A street along x: walls at y = +-6 m from z = -1.5 to 2 m, and its ground (z = -1.7 m)
+    between them, out to 30 m, seen from the origin (no point behind a wall)."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.arange(-30.0, 30.0, 0.25)
+    walls = []
+    for y in (-6.0, 6.0):
+        for z in torch.arange(-1.5, 2.0, 0.25):
+            walls.append(torch.stack([x, torch.full_like(x, y), torch.full_like(x, float(z))], 1))
+    gx, gy = torch.meshgrid(torch.arange(-30.0, 30.0, 0.5), torch.arange(-5.5, 5.6, 0.5), indexing="ij")
+    ground = torch.stack([gx.flatten(), gy.flatten(), torch.full((gx.numel(),), -1.7)], 1)
+    pts = torch.cat(walls + [ground])
+    return pts + 0.01 * torch.randn(pts.shape, generator=g)
+
+
+def _shift(dy: float) -> torch.Tensor:
+    T = torch.eye(4)
+    T[1, 3] = dy
+    return T
+
+
+def test_right_placement_beats_one_in_the_seen_free_space():
+    src = _street(0)[None]
+    tgt = _street(1)[None]
+    mask_s, mask_t = torch.ones(src.shape[:2], dtype=torch.bool), torch.ones(tgt.shape[:2], dtype=torch.bool)
+    check = FreeSpaceCheck()
+    # right; a wall moved into the street (8 m over); the whole street moved 40 m to the side
+    T = torch.stack([_shift(0.0), _shift(8.0), _shift(40.0)])[None]
+    score = check(src, mask_s, tgt, mask_t, T)[0]
+    assert score.shape == (3,)
+    assert float(score[0]) > 0.8  # its walls on the target's walls, nothing in the street
+    assert float(score[1]) < 0.2  # a wall in the middle of the street the target saw down
+    assert float(score[2]) < 0.05  # nothing laid on the target's structure
+    assert bool((score >= 0).all() and (score < 1).all())
+
+
+def test_batches_masks_and_non_finite_poses():
+    a, b = _street(0), _street(1)
+    src, tgt = torch.stack([a, a]), torch.stack([b, b])
+    mask_s = torch.ones(src.shape[:2], dtype=torch.bool)
+    mask_t = torch.ones(tgt.shape[:2], dtype=torch.bool)
+    check = FreeSpaceCheck()
+    T = torch.stack([_shift(0.0), _shift(8.0)])[None].repeat(2, 1, 1, 1)
+    T[1, 1, 0, 0] = math.nan
+    score = check(src, mask_s, tgt, mask_t, T)
+    assert score.shape == (2, 2)
+    assert torch.allclose(score[0, 0], score[1, 0]) and float(score[1, 1]) == 0.0  # NaN pose: 0
+    # masked-out points take no part: the source without its walls lays no structure
+    no_walls = mask_s.clone()
+    no_walls[:, : a.shape[0] - 120 * 23] = False
+    assert float(check(src, no_walls, tgt, mask_t, T)[0, 0]) == 0.0
+    # the free range: the street's farthest return ahead and the walls to the side
+    free = check.free_range(tgt[:1], mask_t[:1])[0]
+    assert free.shape == (check.bins,)
+    ahead, side = check._bin(torch.tensor(0.0)), check._bin(torch.tensor(math.pi / 2))
+    assert 27.0 < float(free[ahead]) < 31.0 and 5.5 < float(free[side]) < 6.5
+
+
+def test_bad_input_is_named():
+    check = FreeSpaceCheck()
+    src, mask = torch.zeros(1, 10, 3), torch.ones(1, 10, dtype=torch.bool)
+    with pytest.raises(ValueError, match="transforms must be"):
+        check(src, mask, src, mask, torch.eye(4)[None])
+    with pytest.raises(ValueError, match="FreeSpaceCheck"):
+        FreeSpaceCheck(margin=-1.0)
+
+
+def test_the_far_search_picks_with_it_in_the_recipe():
+    import recipes
+    from recipes.configs import RegFormerConfig
+
+    model = recipes.create_model("regformer_pp_kitti_bev", pretrained=False, bev_far_judge="free_space")
+    assert isinstance(model.coarse_search.pick, FreeSpaceCheck)
+    assert model.coarse_search.judge is model.confidence  # the confidence still decides the retry
+    with pytest.raises(ValueError, match="bev_far_judge"):
+        RegFormerConfig(bev_far_judge="nearest")
