@@ -44,7 +44,8 @@ from ..geometry import matrix_to_quat, quat_mul, quat_to_matrix
 from .checks import check_cloud_pair, check_mask, check_tensor
 from .ground import ground_plane, level_rotation
 
-__all__ = ["BEVPoseSearch", "BEVSearchOutput", "bev_structure_map", "pad_clouds", "rotate_structure_map"]
+__all__ = ["BEVPoseSearch", "BEVSearchOutput", "bev_structure_map", "moved_structure_maps", "pad_clouds",
+           "rotate_structure_map"]
 
 
 def pad_clouds(clouds, device=None) -> tuple[Tensor, Tensor]:
@@ -101,6 +102,32 @@ def bev_structure_map(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, extent: f
     if cell <= 0 or extent <= 0:
         raise ValueError(f"cell and extent must be positive, got cell={cell}, extent={extent}")
     return (cell_height_span(xyz.detach().float(), mask, cell, extent) > min_height).float()
+
+
+def moved_structure_maps(src_xyz: Tensor, src_mask: Tensor, transforms: Tensor, *, cell: float = 1.0,
+                         extent: float = 40.0, min_height: float = 0.3) -> tuple[Tensor, Tensor]:
+    """The structure maps of each source moved by each of its K candidate poses, for scores of
+    poses (:class:`lidarreg.layers.confidence.PoseConfidence`,
+    :class:`lidarreg.layers.free_space.FreeSpaceCheck`).
+
+    Args:
+        src_xyz: (B, N, 3) points; src_mask: (B, N) bool.
+        transforms: (B, K, 4, 4) source -> target poses (a non-finite pose moves nothing: the
+            identity stands in for it).
+        cell, extent, min_height: of :func:`bev_structure_map`.
+
+    Returns:
+        ``(maps (B * K, G, G) float, finite (B * K,) bool)``, candidate-major within each pair.
+    """
+    B, K = transforms.shape[:2]
+    T = transforms.detach().float().reshape(B * K, 4, 4)
+    finite = torch.isfinite(T).flatten(1).all(1)
+    T = torch.where(finite[:, None, None], T, torch.eye(4, device=T.device).expand_as(T))
+    src = src_xyz.detach().float().repeat_interleave(K, 0) if K > 1 else src_xyz.detach().float()
+    moved = torch.baddbmm(T[:, None, :3, 3], src, T[:, :3, :3].transpose(1, 2))  # R p + t, in one pass
+    maps = bev_structure_map(moved, src_mask.repeat_interleave(K, 0) if K > 1 else src_mask, cell=cell,
+                             extent=extent, min_height=min_height)
+    return maps, finite
 
 
 def rotate_structure_map(smap: Tensor, psi: Tensor, centre: Tensor | None = None) -> Tensor:

@@ -47,7 +47,7 @@ from torch import Tensor, nn
 
 from lidarreg_ops import shift_overlap
 
-from .bev_search import bev_structure_map, rotate_structure_map
+from .bev_search import bev_structure_map, moved_structure_maps, rotate_structure_map
 from .checks import check_cloud_pair
 
 __all__ = ["DEFAULT_PRIOR", "DEFAULT_THRESHOLD", "PoseConfidence"]
@@ -136,13 +136,8 @@ class PoseConfidence(nn.Module):
                              f"got transform {tuple(transform.shape)}, source {tuple(src_xyz.shape)}, "
                              f"target {tuple(tgt_xyz.shape)}")
         K = transform.shape[1] if transform.ndim == 4 else 1  # candidates per pair: the target's map once
-        T = transform.detach().float().reshape(B * K, 4, 4)
-        finite = torch.isfinite(T).flatten(1).all(1)
-        T = torch.where(finite[:, None, None], T, torch.eye(4, device=T.device).expand_as(T))
-        src = src_xyz.detach().float().repeat_interleave(K, 0) if K > 1 else src_xyz.detach().float()
-        moved = torch.baddbmm(T[:, None, :3, 3], src, T[:, :3, :3].transpose(1, 2))  # R p + t, in one pass
-        smap = bev_structure_map(moved, src_mask.repeat_interleave(K, 0) if K > 1 else src_mask, cell=self.cell,
-                                 extent=self.extent, min_height=self.min_height)
+        smap, finite = moved_structure_maps(src_xyz, src_mask, transform.reshape(B, K, 4, 4), cell=self.cell,
+                                            extent=self.extent, min_height=self.min_height)
         tmap = self.target_map(tgt_xyz, tgt_mask) if target_map is None else target_map
         if tuple(tmap.shape) != (B, *smap.shape[1:]):
             raise ValueError(f"target_map must be the ({B}, {smap.shape[1]}, {smap.shape[2]}) map of target_map(), "

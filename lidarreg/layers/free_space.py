@@ -23,7 +23,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from .bev_search import bev_structure_map
+from .bev_search import bev_structure_map, moved_structure_maps
 from .checks import check_cloud_pair
 
 __all__ = ["FreeSpaceCheck"]
@@ -83,13 +83,9 @@ class FreeSpaceCheck(nn.Module):
         if transforms.ndim != 4 or transforms.shape[0] != B or transforms.shape[-2:] != (4, 4):
             raise ValueError(f"transforms must be (B, K, 4, 4) with B = {B}, got {tuple(transforms.shape)}")
         K = transforms.shape[1]
-        T = transforms.detach().float().reshape(B * K, 4, 4)
-        finite = torch.isfinite(T).flatten(1).all(1)
-        T = torch.where(finite[:, None, None], T, torch.eye(4, device=T.device).expand_as(T))
-        src = src_xyz.detach().float().repeat_interleave(K, 0)
-        moved = torch.baddbmm(T[:, None, :3, 3], src, T[:, :3, :3].transpose(1, 2))
         kw = dict(cell=self.cell, extent=self.extent, min_height=self.min_height)
-        smap = bev_structure_map(moved, src_mask.repeat_interleave(K, 0), **kw) > 0  # (BK, G, G)
+        smap, finite = moved_structure_maps(src_xyz, src_mask, transforms, **kw)
+        smap = smap > 0  # (BK, G, G)
         tmap = (bev_structure_map(tgt_xyz.detach().float(), tgt_mask, **kw) > 0).repeat_interleave(K, 0)
         free = self.free_range(tgt_xyz, tgt_mask).repeat_interleave(K, 0)  # (BK, bins)
         seen_free = self.cell_range < free[:, self.cell_bin.flatten()].view_as(smap) - self.margin

@@ -447,12 +447,10 @@ class RangeProjection(nn.Module):
         filled = winner >= 0
         if B == 1 and clouds[0].shape[0]:  # the winners read from the points themselves, empty pixels zeroed
             gathered = zero_rows(clouds[0].to(dtype).index_select(0, winner.clamp(min=0)), filled)
+            index = winner.view(1, H * W)
         else:  # the points and one zero row that the empty pixels read
             table = torch.cat([p.to(dtype) for p in clouds] + [torch.zeros(1, ncol, dtype=dtype, device=device)])
             gathered = table.index_select(0, torch.where(filled, winner, table.shape[0] - 1))
-        if B == 1:
-            index = winner.view(1, H * W)
-        else:
             offsets = torch.tensor([0] + [p.shape[0] for p in clouds], device=device).cumsum(0)
             index = torch.where(filled.view(B, H * W), winner.view(B, H * W) - offsets[:B, None], -1)
 
