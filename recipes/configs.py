@@ -117,6 +117,13 @@ class RegFormerConfig:
     ``BEVPoseSearch(judge=...)``) or ``free_space`` (the confidence decides the retry, and
     :class:`lidarreg.layers.free_space.FreeSpaceCheck` chooses: the placement that puts the least
     structure where the target saw free space; ``BEVPoseSearch(pick=...)``)."""
+    bev_pick_below: float = 1.0
+    """With ``bev_far_judge = "free_space"``: the free-space check chooses among the candidates of
+    the pairs whose best candidate the confidence scores below this (1: every pair), the
+    confidence among the others (``BEVPoseSearch(pick_below=...)``)."""
+    bev_free_space_prior: float = 1.0
+    """The free-space check's prior, cells added to its score's denominator
+    (``FreeSpaceCheck(prior=...)``)."""
     head_mlp: tuple[int, ...] = (128, 64)
     refine_windows: tuple[tuple[int, int], ...] = ((11, 41), (7, 25), (5, 15))
     refine_k_target: tuple[int, ...] = (10, 6, 6)
@@ -147,6 +154,10 @@ class RegFormerConfig:
     """Levels 0, 1, 2: the refiner's cost volume, set upconvs and head run on one source pixel in
     this many, on a diagonal lattice (1: all; ``PWCPoseRefiner(source_keep=...)``). A speed
     setting: the cost of a level is about proportional to its source pixels. Not in the paper."""
+    refine_max_step: Optional[tuple[float, float]] = None
+    """Inference only: a level's residual that moves the pose more than this many metres or
+    degrees is not applied (``PWCPoseRefiner(max_step=...)``, a trust region; None: every
+    residual is applied). Not in the paper."""
     refine_start_noise: tuple[float, float] = (0.0, 0.0)
     """Training only: the refiner starts from the coarse pose moved by a random offset of up to
     this many metres (x, y; a quarter of it in z) and degrees (yaw; a third of it in roll and
@@ -202,6 +213,9 @@ class RegFormerConfig:
             raise ValueError(f"refine_fallback_margin must be None or in [0, 1], got {self.refine_fallback_margin!r}")
         if self.bev_far_judge not in ("overlap", "confidence", "free_space"):
             raise ValueError(f"bev_far_judge must be 'overlap', 'confidence' or 'free_space', got {self.bev_far_judge!r}")
+        if not 0.0 <= self.bev_pick_below <= 1.0 or not self.bev_free_space_prior > 0:
+            raise ValueError(f"bev_pick_below must be in [0, 1] and bev_free_space_prior positive, got "
+                             f"{self.bev_pick_below!r}, {self.bev_free_space_prior!r}")
         if self.bev_retry_confidence and self.bev_far_judge == "overlap":
             raise ValueError(f"bev_retry_confidence={self.bev_retry_confidence} needs bev_far_judge='confidence' or "
                              f"'free_space' (the confidence scores the first search's pose), got {self.bev_far_judge!r}")

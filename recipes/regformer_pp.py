@@ -77,8 +77,9 @@ class RegFormer(RegistrationModel, nn.Module):
                           far_candidates=c.bev_far_candidates,
                           judge=self.confidence if c.bev_far_judge in ("confidence", "free_space") else None,
                           retry_confidence=c.bev_retry_confidence,
-                          pick=(FreeSpaceCheck(cell=c.bev_cell, extent=c.bev_extent, min_height=c.bev_min_height)
-                                if c.bev_far_judge == "free_space" else None))
+                          pick=(FreeSpaceCheck(cell=c.bev_cell, extent=c.bev_extent, min_height=c.bev_min_height,
+                                               prior=c.bev_free_space_prior)
+                                if c.bev_far_judge == "free_space" else None), pick_below=c.bev_pick_below)
             if c.coarse_pose == "bev_search" else None
         )
         self.refiner = PWCPoseRefiner(
@@ -86,7 +87,7 @@ class RegFormer(RegistrationModel, nn.Module):
             head_mlp=c.head_mlp, detach_pose=c.refine_detach_pose, residual=c.refine_residual,
             match_radius=c.refine_match_radius, match_tangent=c.refine_match_tangent, solver=c.refine_solver,
             robust_scale=c.refine_robust_scale, area_range=c.refine_area_range, planes=c.refine_planes,
-            source_keep=c.refine_source_keep, backend=c.ops_backend,
+            source_keep=c.refine_source_keep, max_step=c.refine_max_step, backend=c.ops_backend,
         )
         self.criterion = RegistrationLoss(alpha=c.loss_alpha, k_t_init=c.loss_k_t, k_r_init=c.loss_k_r,
                                           sign_invariant=c.loss_sign_invariant)

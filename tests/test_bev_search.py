@@ -333,6 +333,28 @@ def test_a_judge_chooses_among_the_far_candidates():
         BEVPoseSearch(judge=3.0)
 
 
+def test_the_pick_chooses_only_where_the_judge_is_unsure():
+    from lidarreg.geometry import se3_from_qt
+
+    src, tgt, T = _pair(7, 12.0, (28.0, 6.0))
+    far_from_truth = lambda M: -(M[:, :2, 3] - T[:2, 3]).norm(dim=1)  # noqa: E731
+    # the judge prefers the farthest candidate, the pick the nearest
+    for judge_level, picked in ((0.9, False), (0.1, True)):
+        judge = _Judge(lambda M, lv=judge_level: lv - 1e-3 * far_from_truth(M))  # in [0, 1], the farthest best
+        pick = _Judge(far_from_truth)
+        q, t, _ = _run(BEVPoseSearch(far_shift=40.0, judge=judge, pick=pick, pick_below=0.25), src, tgt)
+        cands = judge.seen[-1][0]
+        want = cands[torch.argmax(far_from_truth(cands))] if picked else cands[torch.argmin(far_from_truth(cands))]
+        assert torch.allclose(se3_from_qt(q, t)[0], want, atol=1e-5)
+        assert len(pick.seen) == int(picked)  # the pick is asked only where the judge's best is below 0.25
+    # pick_below = 1: the pick always chooses (every score is below 1)
+    judge, pick = _Judge(lambda M: 0.9 - 1e-3 * far_from_truth(M)), _Judge(far_from_truth)
+    q, t, _ = _run(BEVPoseSearch(far_shift=40.0, judge=judge, pick=pick), src, tgt)
+    assert (t[0, :2] - T[:2, 3]).norm() < 0.5 and len(pick.seen) == 1
+    with pytest.raises(ValueError, match="pick_below"):
+        BEVPoseSearch(pick_below=1.5)
+
+
 def test_a_first_pose_the_judge_scores_low_sends_a_sure_pair_to_the_far_search():
     import recipes
     from lidarreg.geometry import se3_from_qt

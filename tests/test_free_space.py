@@ -9,6 +9,7 @@ import math
 import pytest
 import torch
 
+from lidarreg.layers.bev_search import seen_free_map
 from lidarreg.layers.free_space import FreeSpaceCheck
 
 
@@ -63,11 +64,11 @@ def test_batches_masks_and_non_finite_poses():
     no_walls = mask_s.clone()
     no_walls[:, : a.shape[0] - 120 * 23] = False
     assert float(check(src, no_walls, tgt, mask_t, T)[0, 0]) == 0.0
-    # the free range: the street's farthest return ahead and the walls to the side
-    free = check.free_range(tgt[:1], mask_t[:1])[0]
-    assert free.shape == (check.bins,)
-    ahead, side = check._bin(torch.tensor(0.0)), check._bin(torch.tensor(math.pi / 2))
-    assert 27.0 < float(free[ahead]) < 31.0 and 5.5 < float(free[side]) < 6.5
+    # the seen free space: the street ahead up to its farthest return, not past the walls to the side
+    free = seen_free_map(tgt[:1], mask_t[:1])[0]  # 1 m cells over +-40 m, the sensor at (40, 40)
+    assert bool(free[40 + 20, 40]) and not bool(free[40 + 35, 40])
+    assert not bool(free[40, 40 + 10]) and not bool(free[40, 40 - 10])
+    assert bool(free[40 + 3, 40]) and float(free.float().mean()) < 0.2
 
 
 def test_bad_input_is_named():

@@ -465,6 +465,46 @@ def test_refiner_composes_residuals_as_eq_17_18():
         torch.testing.assert_close(se3_from_qt(*poses[lv]).double(), T, rtol=0, atol=1e-5)
 
 
+def test_max_step_keeps_the_start_of_a_level_whose_residual_leaves_the_trust_region():
+    """In inference a residual past ``max_step`` (metres, degrees) is not applied; the others
+    are, as Eq. 16-17 say; in training every residual is applied."""
+    src, tgt, coarse, _ = small_pair()
+    residual = {2: (axis_angle([0, 0, 1], 3.0), [0.5, 0.0, 0.0]),  # turns 3 deg: past 2.5
+                1: (axis_angle([1, 0, 0], -2.0), [0.0, 0.5, 0.0]),
+                0: (axis_angle([0, 1, 1], 1.0), [0.0, 0.0, -0.9])}  # moves 0.9 m: past 0.8
+    refiner = small_refiner(max_step=(0.8, 2.5))
+    with torch.no_grad():
+        for lv, (dq, dt) in residual.items():
+            head = refiner.head[lv]
+            head.fc_q.weight.zero_()
+            head.fc_t.weight.zero_()
+            head.fc_q.bias.copy_(dq.float())
+            head.fc_t.bias.copy_(torch.tensor(dt))
+    q3 = axis_angle([0.3, 0.2, 1.0], 25.0).float().expand(2, 4)
+    t3 = torch.tensor([2.0, -1.0, 0.3]).expand(2, 3)
+    T3 = se3_from_qt(q3.double(), t3.double())
+    for training, applied in ((False, (1,)), (True, (2, 1, 0))):
+        refiner.train(training)
+        with torch.no_grad():
+            poses, _ = refiner(src, tgt, coarse, q3, t3)
+        T = T3
+        for lv in (2, 1, 0):
+            if lv in applied:
+                dq, dt = residual[lv]
+                T = se3_from_qt(dq, torch.tensor(dt, dtype=torch.float64)) @ T
+            torch.testing.assert_close(se3_from_qt(*poses[lv]).double(), T, rtol=0, atol=1e-5)
+    refiner.eval()
+    with torch.no_grad():  # within the trust region: the same poses as without one, bit for bit
+        refiner.max_step = (10.0, 10.0)
+        a = refiner(src, tgt, coarse, q3, t3).poses
+        refiner.max_step = None
+        b = refiner(src, tgt, coarse, q3, t3).poses
+    assert all(torch.equal(x, y) for pa, pb in zip(a, b) for x, y in zip(pa, pb))
+    for bad, err in (((1.0,), TypeError), ((0.0, 2.0), ValueError), ("far", TypeError)):
+        with pytest.raises(err, match="max_step"):
+            small_refiner(max_step=bad)
+
+
 def garbage_copy(level: PyramidLevel, gen, nan: bool) -> PyramidLevel:
     inv = ~level.mask
     xyz, feat = level.xyz.clone(), level.feat.clone()

@@ -45,7 +45,7 @@ from .checks import check_cloud_pair, check_mask, check_tensor
 from .ground import ground_plane, level_rotation
 
 __all__ = ["BEVPoseSearch", "BEVSearchOutput", "bev_structure_map", "moved_structure_maps", "pad_clouds",
-           "rotate_structure_map"]
+           "rotate_structure_map", "seen_free_map"]
 
 
 def pad_clouds(clouds, device=None) -> tuple[Tensor, Tensor]:
@@ -130,6 +130,38 @@ def moved_structure_maps(src_xyz: Tensor, src_mask: Tensor, transforms: Tensor, 
     return maps, finite
 
 
+def seen_free_map(xyz: Tensor, mask: Tensor, *, cell: float = 1.0, extent: float = 40.0, bins: int = 720,
+                  margin: float = 2.0) -> Tensor:
+    """Where each cloud's sensor saw free space, on the grid of :func:`bev_structure_map`.
+
+    A cell is seen free where its centre lies nearer the sensor (the origin) than the cloud's
+    farthest return in its azimuth, less ``margin``: the lasers passed through it.
+
+    Args:
+        xyz: (B, N, 3) points in the sensor's frame (x, y in the ground plane); mask: (B, N) bool.
+        cell, extent: of the grid (m); bins: azimuth bins of the farthest returns; margin: (m).
+
+    Returns:
+        (B, G, G) bool, ``G = round(2 * extent / cell)``.
+    """
+    check_tensor(xyz, "xyz", "(B, N, 3)", ndim=3, last=3, floating=True)
+    check_mask(mask, "mask", xyz.shape[:2], dims="(B, N)")
+    if cell <= 0 or extent <= 0 or bins < 1 or margin < 0:
+        raise ValueError(f"seen_free_map: cell, extent and bins must be positive and margin >= 0, got cell={cell}, "
+                         f"extent={extent}, bins={bins}, margin={margin}")
+    x = xyz.detach().double()
+    r = torch.hypot(x[..., 0], x[..., 1])
+    r = torch.where(mask & torch.isfinite(r), r, 0.0)
+    az_bin = lambda az: torch.floor((az + math.pi) / (2 * math.pi) * bins).long().remainder(bins)  # noqa: E731
+    b = az_bin(torch.atan2(x[..., 1], x[..., 0]).nan_to_num(0.0))
+    far = torch.zeros(x.shape[0], bins, dtype=torch.float64, device=x.device).scatter_reduce_(1, b, r, "amax").float()
+    G = int(round(2 * extent / cell))
+    centre = (torch.arange(G, dtype=torch.float64, device=x.device) + 0.5) * cell - extent  # cell centres (m)
+    cx, cy = centre[:, None].expand(G, G), centre[None, :].expand(G, G)
+    cell_range, cell_bin = torch.hypot(cx, cy).float(), az_bin(torch.atan2(cy, cx))
+    return cell_range < far[:, cell_bin.flatten()].view(-1, G, G) - margin
+
+
 def rotate_structure_map(smap: Tensor, psi: Tensor, centre: Tensor | None = None) -> Tensor:
     """(B, G, G) structure maps turned about their centre by (B, Y) yaws (radians) -> (B, Y, G, G) bool.
 
@@ -197,8 +229,11 @@ class BEVPoseSearch(nn.Module):
             (e.g. :class:`lidarreg.layers.confidence.PoseConfidence`: the placement without a
             rival), and the best-scored is taken.
         pick: a module of the judge's signature that chooses among the candidates instead of the
-            judge (which then only decides the retry), e.g.
-            :class:`lidarreg.layers.free_space.FreeSpaceCheck`; None: the judge chooses.
+            judge where the judge is unsure (its best candidate scores below ``pick_below``), e.g.
+            :class:`lidarreg.layers.free_space.FreeSpaceCheck`; None: the judge chooses. Without a
+            judge, the pick chooses among every pair's candidates.
+        pick_below: with a judge and a pick, the pick chooses among the candidates of the pairs
+            whose best candidate the judge scores below this (1: every pair; 0: none).
 
     ``forward(src_xyz (B, N, 3), src_mask (B, N), tgt_xyz (B, M, 3), tgt_mask (B, M), q (B, 4))``
     returns a :class:`BEVSearchOutput` ``(q (B, 4), t (B, 3), score (B,))`` such that
@@ -212,8 +247,11 @@ class BEVPoseSearch(nn.Module):
                  yaw_range_deg: float = 180.0, yaw_step_deg: float = 1.5, min_height: float = 0.3,
                  tilt: str = "ground", far_shift: float = 0.0, far_cell: float = 2.0, far_extent: float = 60.0,
                  retry_below: float = 0.5, far_candidates: int = 6, judge: nn.Module | None = None,
-                 retry_confidence: float = 0.0, pick: nn.Module | None = None) -> None:
+                 retry_confidence: float = 0.0, pick: nn.Module | None = None, pick_below: float = 1.0) -> None:
         super().__init__()
+        if not 0.0 <= pick_below <= 1.0:
+            raise ValueError(f"BEVPoseSearch: pick_below must be in [0, 1], got {pick_below}")
+        self.pick_below = float(pick_below)
         for name, m in (("judge", judge), ("pick", pick)):
             if m is not None and not callable(m):
                 raise TypeError(f"BEVPoseSearch: {name} must be None or a module scoring poses, got {type(m).__name__}")
@@ -375,11 +413,15 @@ class BEVPoseSearch(nn.Module):
                 far = self._far(smap[unsure], tmap[unsure], yaw[unsure])  # (U, K)
                 # the candidates: the first search's placement, then the far search's
                 cand = _Placement(*(torch.cat([a[unsure, None], b], 1) for a, b in zip(found, far)))  # (U, K + 1)
-                chooser = self.pick if self.pick is not None else self.judge
-                if chooser is None:  # the most structure laid onto itself (the first search on a tie)
+                if self.judge is None and self.pick is None:  # the most structure laid onto itself (the first on a tie)
                     pick = cand.normalised.argmax(1)
                 else:
-                    pick = judged(unsure, cand.psi, cand.shift, chooser).argmax(1)
+                    scores = judged(unsure, cand.psi, cand.shift, self.judge if self.judge is not None else self.pick)
+                    pick = scores.argmax(1)
+                    if self.pick is not None and self.judge is not None:  # the pick where the judge is unsure
+                        doubt = (scores.max(1).values < self.pick_below).nonzero().squeeze(1)
+                        if doubt.numel():
+                            pick[doubt] = judged(unsure[doubt], cand.psi[doubt], cand.shift[doubt], self.pick).argmax(1)
                 u = torch.arange(unsure.numel(), device=pick.device)
                 psi, shift, best = psi.clone(), shift.clone(), best.clone()
                 psi[unsure], shift[unsure], best[unsure] = cand.psi[u, pick], cand.shift[u, pick], cand.best[u, pick]

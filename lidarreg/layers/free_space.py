@@ -8,7 +8,7 @@ for each candidate source -> target pose, the structure cells of the moved sourc
 the target's (``overlap``) and those that lie nearer the target's sensor than its farthest
 return in their direction, less a margin (``violations``: a cell on the target's own structure
 counts too where the target saw farther beside it), and scores
-``overlap / (overlap + violations + 1)``.
+``overlap / (overlap + violations + prior)``.
 
 On the far-search candidates of pairs 20-40 m apart of three calibration drives it picks a right
 placement for all 87 pairs that have one, where the confidence (the placement without a rival)
@@ -18,12 +18,10 @@ and ``bev_far_judge = "free_space"`` in the recipes use it.
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import Tensor, nn
 
-from .bev_search import bev_structure_map, moved_structure_maps
+from .bev_search import bev_structure_map, moved_structure_maps, seen_free_map
 from .checks import check_cloud_pair
 
 __all__ = ["FreeSpaceCheck"]
@@ -38,6 +36,8 @@ class FreeSpaceCheck(nn.Module):
             search's: 1 m cells over ``[-40, 40)`` m, 0.3 m of vertical span).
         bins: azimuth bins of the target's free range (the farthest return in each).
         margin: metres a structure cell must lie nearer than the free range to violate it.
+        prior: cells added to the score's denominator, so that a pose laying few cells scores
+            low whatever their share (1: the bare ratio).
 
     ``forward(src_xyz (B, N, 3), src_mask (B, N), tgt_xyz (B, M, 3), tgt_mask (B, M),
     transforms (B, K, 4, 4))`` -> (B, K) scores in [0, 1); no gradient. The points are in
@@ -45,35 +45,17 @@ class FreeSpaceCheck(nn.Module):
     """
 
     def __init__(self, cell: float = 1.0, extent: float = 40.0, min_height: float = 0.3, *, bins: int = 720,
-                 margin: float = 2.0) -> None:
+                 margin: float = 2.0, prior: float = 1.0) -> None:
         super().__init__()
-        if cell <= 0 or extent <= 0 or bins < 1 or margin < 0:
-            raise ValueError(f"FreeSpaceCheck: cell, extent and bins must be positive and margin >= 0, got "
-                             f"cell={cell}, extent={extent}, bins={bins}, margin={margin}")
+        if cell <= 0 or extent <= 0 or bins < 1 or margin < 0 or prior <= 0:
+            raise ValueError(f"FreeSpaceCheck: cell, extent, bins and prior must be positive and margin >= 0, got "
+                             f"cell={cell}, extent={extent}, bins={bins}, margin={margin}, prior={prior}")
         self.cell, self.extent, self.min_height = float(cell), float(extent), float(min_height)
-        self.bins, self.margin = int(bins), float(margin)
-        G = int(round(2 * extent / cell))
-        centre = (torch.arange(G, dtype=torch.float64) + 0.5) * cell - extent  # cell centres (m)
-        x, y = centre[:, None].expand(G, G), centre[None, :].expand(G, G)
-        self.register_buffer("cell_range", torch.hypot(x, y).float(), persistent=False)  # (G, G)
-        self.register_buffer("cell_bin", self._bin(torch.atan2(y, x)), persistent=False)  # (G, G) int64
+        self.bins, self.margin, self.prior = int(bins), float(margin), float(prior)
 
     def extra_repr(self) -> str:
         return (f"cell={self.cell}, extent={self.extent}, min_height={self.min_height}, bins={self.bins}, "
-                f"margin={self.margin}")
-
-    def _bin(self, az: Tensor) -> Tensor:
-        return (torch.floor((az + math.pi) / (2 * math.pi) * self.bins).long()).remainder(self.bins)
-
-    def free_range(self, tgt_xyz: Tensor, tgt_mask: Tensor) -> Tensor:
-        """(B, M, 3), (B, M) -> (B, bins): the horizontal range of the target's farthest return
-        in each azimuth bin (0 where it has none)."""
-        x = tgt_xyz.detach().double()
-        r = torch.hypot(x[..., 0], x[..., 1])
-        r = torch.where(tgt_mask & torch.isfinite(r), r, 0.0)
-        b = self._bin(torch.atan2(x[..., 1], x[..., 0]).nan_to_num(0.0))
-        out = torch.zeros(x.shape[0], self.bins, dtype=torch.float64, device=x.device)
-        return out.scatter_reduce_(1, b, r, "amax").float()
+                f"margin={self.margin}, prior={self.prior}")
 
     @torch.no_grad()
     def forward(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
@@ -87,9 +69,9 @@ class FreeSpaceCheck(nn.Module):
         smap, finite = moved_structure_maps(src_xyz, src_mask, transforms, **kw)
         smap = smap > 0  # (BK, G, G)
         tmap = (bev_structure_map(tgt_xyz.detach().float(), tgt_mask, **kw) > 0).repeat_interleave(K, 0)
-        free = self.free_range(tgt_xyz, tgt_mask).repeat_interleave(K, 0)  # (BK, bins)
-        seen_free = self.cell_range < free[:, self.cell_bin.flatten()].view_as(smap) - self.margin
+        seen_free = seen_free_map(tgt_xyz, tgt_mask, cell=self.cell, extent=self.extent, bins=self.bins,
+                                  margin=self.margin).repeat_interleave(K, 0)  # (BK, G, G)
         overlap = (smap & tmap).flatten(1).sum(1).float()
         violations = (smap & seen_free).flatten(1).sum(1).float()
-        score = overlap / (overlap + violations + 1.0)
+        score = overlap / (overlap + violations + self.prior)
         return torch.where(finite, score, torch.zeros_like(score)).view(B, K)

@@ -23,6 +23,7 @@ features, whatever they hold) affects any output at a valid one. See ``docs/refi
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple, Sequence
 
 import torch
@@ -355,6 +356,10 @@ class PWCPoseRefiner(nn.Module):
             (:func:`source_lattice`); the others count as invalid at that level and at the
             next finer level's set upconv. The cost of a level is about proportional to its
             source pixels; the target keeps all its pixels (docs/refinement.md, "Speed").
+        max_step: ``(metres, degrees)`` or None: in inference a level's residual that moves the
+            pose more than this (or turns it more) is not applied, and the level keeps its start
+            (a trust region: the refiner corrects the small offsets it was trained on, and a larger
+            step is an extrapolation; None: every residual is applied). Not in the paper.
         wrap: wrap windows around the azimuth seam.
         backend: backend of :func:`lidarreg_ops.window_select_k`.
 
@@ -407,6 +412,7 @@ class PWCPoseRefiner(nn.Module):
         plane_radius=(0.5, 1.0, 2.0),
         plane_min_rows=(2, 1, 1),
         source_keep=1,
+        max_step=None,
         wrap: bool = True,
         backend: str | None = None,
     ) -> None:
@@ -429,6 +435,15 @@ class PWCPoseRefiner(nn.Module):
         self.plane_radius = _per_level(plane_radius, "plane_radius", check_distance)
         self.plane_min_rows = _per_level(plane_min_rows, "plane_min_rows", check_positive_int)
         self.source_keep = _per_level(source_keep, "source_keep", check_positive_int)
+        if max_step is not None:
+            try:
+                max_t, max_r = (float(v) for v in max_step)
+            except (TypeError, ValueError):
+                raise TypeError(f"max_step must be None or (metres, degrees), got {max_step!r}") from None
+            if not (max_t > 0 and max_r > 0):
+                raise ValueError(f"max_step must be positive (metres, degrees), got {max_step!r}")
+            max_step = (max_t, max_r)
+        self.max_step = max_step
         self.wrap = bool(wrap)
         self.match_radius = _per_level(match_radius, "match_radius", check_distance)
         self.match_tangent = _per_level(match_tangent, "match_tangent", lambda v, n: float(v))
@@ -627,8 +642,22 @@ class PWCPoseRefiner(nn.Module):
                 logits = logits.reshape(me.shape)
             else:
                 dq, dt, logits = self.head[lv](me, head_feat, src.mask, return_logits=True)
+            if self.max_step is not None and not self.training:  # a correction past the trust region is not made
+                dq, dt = _within_step(dq, dt, *self.max_step)
             q, t = compose_qt(dq, dt, q, t)
             poses[lv] = (q, t)
             embeddings[lv] = me
             prev, prev_emb, prev_logits = src, me, logits
         return RefinerOutput(poses, embeddings)
+
+
+def _within_step(dq: Tensor, dt: Tensor, max_t: float, max_r_deg: float) -> tuple[Tensor, Tensor]:
+    """The residuals (B, 4), (B, 3), with the identity instead where the residual moves more than
+    ``max_t`` metres or turns more than ``max_r_deg`` degrees (or is not finite)."""
+    angle = 2.0 * torch.atan2(dq[:, 1:].norm(dim=-1), dq[:, 0].abs())
+    big = ~((dt.norm(dim=-1) <= max_t) & (angle <= math.radians(max_r_deg)))
+    if not bool(big.any()):
+        return dq, dt
+    identity = torch.zeros_like(dq)
+    identity[:, 0] = 1.0
+    return torch.where(big[:, None], identity, dq), torch.where(big[:, None], torch.zeros_like(dt), dt)
