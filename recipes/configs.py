@@ -115,8 +115,9 @@ class RegFormerConfig:
     ``overlap`` (the most structure laid onto itself), ``confidence`` (the best-scored by the
     network's :class:`lidarreg.layers.confidence.PoseConfidence`: the placement without a rival;
     ``BEVPoseSearch(judge=...)``) or ``free_space`` (the confidence decides the retry, and
-    :class:`lidarreg.layers.free_space.FreeSpaceCheck` chooses: the placement that puts the least
-    structure where the target saw free space; ``BEVPoseSearch(pick=...)``)."""
+    :class:`lidarreg.layers.free_space.FreeSpaceCheck` chooses where the confidence doubts every
+    candidate, ``bev_pick_below``: the placement that puts the least structure where the target
+    saw free space; ``BEVPoseSearch(pick=...)``)."""
     bev_pick_below: float = 1.0
     """With ``bev_far_judge = "free_space"``: the free-space check chooses among the candidates of
     the pairs whose best candidate the confidence scores below this (1: every pair), the

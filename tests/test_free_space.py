@@ -89,3 +89,25 @@ def test_the_far_search_picks_with_it_in_the_recipe():
     assert model.coarse_search.judge is model.confidence  # the confidence still decides the retry
     with pytest.raises(ValueError, match="bev_far_judge"):
         RegFormerConfig(bev_far_judge="nearest")
+    # where the confidence doubts, with a prior: the settings reach the modules
+    model = recipes.create_model("regformer_pp_kitti_bev", pretrained=False, bev_far_judge="free_space",
+                                 bev_pick_below=0.25, bev_free_space_prior=10.0)
+    assert model.coarse_search.pick_below == 0.25 and model.coarse_search.pick.prior == 10.0
+    for bad in (dict(bev_pick_below=1.5), dict(bev_free_space_prior=0.0)):
+        with pytest.raises(ValueError, match="bev_pick_below"):
+            RegFormerConfig(**bad)
+
+
+def test_a_prior_holds_down_a_pose_that_lays_few_cells():
+    src, tgt = _street(0)[None], _street(1)[None]
+    mask_s, mask_t = torch.ones(src.shape[:2], dtype=torch.bool), torch.ones(tgt.shape[:2], dtype=torch.bool)
+    few = (src[..., 1] < -5.8) & (src[..., 0] < -27.0)  # three metres of one wall: a few cells
+    T = _shift(0.0)[None, None]
+    bare, held = FreeSpaceCheck(), FreeSpaceCheck(prior=10.0)
+    full_bare, full_held = float(bare(src, mask_s, tgt, mask_t, T)), float(held(src, mask_s, tgt, mask_t, T))
+    few_bare, few_held = float(bare(src, few, tgt, mask_t, T)), float(held(src, few, tgt, mask_t, T))
+    assert full_held > 0.8 and abs(full_bare - full_held) < 0.1  # many cells: the prior hardly matters
+    # a few cells and no violation: by the bare ratio nearly the whole street's score, held down by the prior
+    assert few_bare > 0.9 * full_bare and few_held < 0.6 * full_held
+    with pytest.raises(ValueError, match="prior"):
+        FreeSpaceCheck(prior=0.0)

@@ -12,8 +12,10 @@ counts too where the target saw farther beside it), and scores
 
 On the far-search candidates of pairs 20-40 m apart of three calibration drives it picks a right
 placement for all 87 pairs that have one, where the confidence (the placement without a rival)
-picks 78 (docs/bev_search.md, "The free-space pick"). ``BEVPoseSearch(pick=FreeSpaceCheck())``
-and ``bev_far_judge = "free_space"`` in the recipes use it.
+picks 78 (docs/bev_search.md, "The free-space pick"). ``BEVPoseSearch(pick=FreeSpaceCheck(),
+pick_below=...)`` and ``bev_far_judge = "free_space"`` in the recipes use it; the bundled
+weights let it choose where the confidence doubts every candidate (``bev_pick_below = 0.25``,
+``prior = 10``).
 """
 
 from __future__ import annotations
