@@ -441,13 +441,9 @@ def test_refiner_identity_residuals_keep_the_pose():
         assert torch.equal(qq, q3) and torch.equal(tt, t3)
 
 
-def test_refiner_composes_residuals_as_eq_17_18():
-    """Fixed residuals per level (FC weights 0, chosen biases): the poses follow Eq. 16-17."""
-    src, tgt, coarse, _ = small_pair()
-    refiner = small_refiner()
-    residual = {2: (axis_angle([0, 0, 1], 3.0), [1.0, 0.0, 0.0]),
-                1: (axis_angle([1, 0, 0], -2.0), [0.0, 0.5, 0.0]),
-                0: (axis_angle([0, 1, 1], 1.0), [0.0, 0.0, -0.2])}
+def fixed_residuals(refiner, residual):
+    """Set every level's head to output the residual ``{level: (dq, dt)}`` whatever its input
+    (FC weights 0, the residual as the biases); returns a start ``(q3 (2, 4), t3 (2, 3))``."""
     with torch.no_grad():
         for lv, (dq, dt) in residual.items():
             head = refiner.head[lv]
@@ -455,8 +451,17 @@ def test_refiner_composes_residuals_as_eq_17_18():
             head.fc_t.weight.zero_()
             head.fc_q.bias.copy_(dq.float())
             head.fc_t.bias.copy_(torch.tensor(dt))
-    q3 = axis_angle([0.3, 0.2, 1.0], 25.0).float().expand(2, 4)
-    t3 = torch.tensor([2.0, -1.0, 0.3]).expand(2, 3)
+    return axis_angle([0.3, 0.2, 1.0], 25.0).float().expand(2, 4), torch.tensor([2.0, -1.0, 0.3]).expand(2, 3)
+
+
+def test_refiner_composes_residuals_as_eq_17_18():
+    """Fixed residuals per level (FC weights 0, chosen biases): the poses follow Eq. 16-17."""
+    src, tgt, coarse, _ = small_pair()
+    refiner = small_refiner()
+    residual = {2: (axis_angle([0, 0, 1], 3.0), [1.0, 0.0, 0.0]),
+                1: (axis_angle([1, 0, 0], -2.0), [0.0, 0.5, 0.0]),
+                0: (axis_angle([0, 1, 1], 1.0), [0.0, 0.0, -0.2])}
+    q3, t3 = fixed_residuals(refiner, residual)
     poses, _ = refiner(src, tgt, coarse, q3, t3)
     T = se3_from_qt(q3.double(), t3.double())
     for lv in (2, 1, 0):
@@ -473,15 +478,7 @@ def test_max_step_keeps_the_start_of_a_level_whose_residual_leaves_the_trust_reg
                 1: (axis_angle([1, 0, 0], -2.0), [0.0, 0.5, 0.0]),
                 0: (axis_angle([0, 1, 1], 1.0), [0.0, 0.0, -0.9])}  # moves 0.9 m: past 0.8
     refiner = small_refiner(max_step=(0.8, 2.5))
-    with torch.no_grad():
-        for lv, (dq, dt) in residual.items():
-            head = refiner.head[lv]
-            head.fc_q.weight.zero_()
-            head.fc_t.weight.zero_()
-            head.fc_q.bias.copy_(dq.float())
-            head.fc_t.bias.copy_(torch.tensor(dt))
-    q3 = axis_angle([0.3, 0.2, 1.0], 25.0).float().expand(2, 4)
-    t3 = torch.tensor([2.0, -1.0, 0.3]).expand(2, 3)
+    q3, t3 = fixed_residuals(refiner, residual)
     T3 = se3_from_qt(q3.double(), t3.double())
     for training, applied in ((False, (1,)), (True, (2, 1, 0))):
         refiner.train(training)
