@@ -69,11 +69,11 @@ class FreeSpaceCheck(nn.Module):
         K = transforms.shape[1]
         kw = dict(cell=self.cell, extent=self.extent, min_height=self.min_height)
         smap, finite = moved_structure_maps(src_xyz, src_mask, transforms, **kw)
-        smap = smap > 0  # (BK, G, G)
-        tmap = (bev_structure_map(tgt_xyz.detach().float(), tgt_mask, **kw) > 0).repeat_interleave(K, 0)
+        smap = (smap > 0).view(B, K, *smap.shape[1:])  # (B, K, G, G)
+        tmap = bev_structure_map(tgt_xyz.detach().float(), tgt_mask, **kw) > 0  # (B, G, G), for every candidate
         seen_free = seen_free_map(tgt_xyz, tgt_mask, cell=self.cell, extent=self.extent, bins=self.bins,
-                                  margin=self.margin).repeat_interleave(K, 0)  # (BK, G, G)
-        overlap = (smap & tmap).flatten(1).sum(1).float()
-        violations = (smap & seen_free).flatten(1).sum(1).float()
+                                  margin=self.margin)
+        overlap = (smap & tmap[:, None]).flatten(2).sum(2).float()
+        violations = (smap & seen_free[:, None]).flatten(2).sum(2).float()
         score = overlap / (overlap + violations + self.prior)
-        return torch.where(finite, score, torch.zeros_like(score)).view(B, K)
+        return torch.where(finite.view(B, K), score, 0.0)

@@ -655,9 +655,5 @@ def _within_step(dq: Tensor, dt: Tensor, max_t: float, max_r_deg: float) -> tupl
     """The residuals (B, 4), (B, 3), with the identity instead where the residual moves more than
     ``max_t`` metres or turns more than ``max_r_deg`` degrees (or is not finite)."""
     angle = 2.0 * torch.atan2(dq[:, 1:].norm(dim=-1), dq[:, 0].abs())
-    big = ~((dt.norm(dim=-1) <= max_t) & (angle <= math.radians(max_r_deg)))
-    if not bool(big.any()):
-        return dq, dt
-    identity = torch.zeros_like(dq)
-    identity[:, 0] = 1.0
-    return torch.where(big[:, None], identity, dq), torch.where(big[:, None], torch.zeros_like(dt), dt)
+    big = ~((dt.norm(dim=-1) <= max_t) & (angle <= math.radians(max_r_deg)))[:, None]
+    return torch.where(big, dq.new_tensor([1.0, 0.0, 0.0, 0.0]), dq), torch.where(big, 0.0, dt)
