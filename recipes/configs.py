@@ -125,6 +125,9 @@ class RegFormerConfig:
     bev_free_space_prior: float = 1.0
     """The free-space check's prior, cells added to its score's denominator
     (``FreeSpaceCheck(prior=...)``)."""
+    bev_free_space_both_ways: bool = True
+    """The free-space check also moves the target onto the source by the inverse pose
+    (``FreeSpaceCheck(both_ways=...)``; False: the moved source against the target's free space)."""
     head_mlp: tuple[int, ...] = (128, 64)
     refine_windows: tuple[tuple[int, int], ...] = ((11, 41), (7, 25), (5, 15))
     refine_k_target: tuple[int, ...] = (10, 6, 6)

@@ -93,6 +93,10 @@ def test_the_far_search_picks_with_it_in_the_recipe():
     model = recipes.create_model("regformer_pp_kitti_bev", pretrained=False, bev_far_judge="free_space",
                                  bev_pick_below=0.25, bev_free_space_prior=10.0)
     assert model.coarse_search.pick_below == 0.25 and model.coarse_search.pick.prior == 10.0
+    assert model.coarse_search.pick.both_ways  # the default: both scans' free space
+    one_way = recipes.create_model("regformer_pp_kitti_bev", pretrained=False, bev_far_judge="free_space",
+                                   bev_free_space_both_ways=False)
+    assert not one_way.coarse_search.pick.both_ways
     for bad in (dict(bev_pick_below=1.5), dict(bev_free_space_prior=0.0)):
         with pytest.raises(ValueError, match="bev_pick_below"):
             RegFormerConfig(**bad)
@@ -103,7 +107,7 @@ def test_a_prior_holds_down_a_pose_that_lays_few_cells():
     mask_s, mask_t = torch.ones(src.shape[:2], dtype=torch.bool), torch.ones(tgt.shape[:2], dtype=torch.bool)
     few = (src[..., 1] < -5.8) & (src[..., 0] < -27.0)  # three metres of one wall: a few cells
     T = _shift(0.0)[None, None]
-    bare, held = FreeSpaceCheck(), FreeSpaceCheck(prior=10.0)
+    bare, held = FreeSpaceCheck(both_ways=False), FreeSpaceCheck(prior=10.0, both_ways=False)  # the source's view
     full_bare, full_held = float(bare(src, mask_s, tgt, mask_t, T)), float(held(src, mask_s, tgt, mask_t, T))
     few_bare, few_held = float(bare(src, few, tgt, mask_t, T)), float(held(src, few, tgt, mask_t, T))
     assert full_held > 0.8 and abs(full_bare - full_held) < 0.1  # many cells: the prior hardly matters
@@ -111,3 +115,36 @@ def test_a_prior_holds_down_a_pose_that_lays_few_cells():
     assert few_bare > 0.9 * full_bare and few_held < 0.6 * full_held
     with pytest.raises(ValueError, match="prior"):
         FreeSpaceCheck(prior=0.0)
+
+
+def _one_wall(seed: int = 2) -> torch.Tensor:
+    """An open square seen from the origin: one wall at y = 6 m (x in [0, 20)) and ground out to
+    30 m on this side of it, so the sensor saw free space where the street's other wall (y = -6 m) stands."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.arange(0.0, 20.0, 0.25)
+    wall = [torch.stack([x, torch.full_like(x, 6.0), torch.full_like(x, float(z))], 1)
+            for z in torch.arange(-1.5, 2.0, 0.25)]
+    r, az = torch.meshgrid(torch.arange(2.0, 30.0, 0.5), torch.arange(0.0, 2 * math.pi, 0.02), indexing="ij")
+    ground = torch.stack([r * torch.cos(az), r * torch.sin(az), torch.full_like(r, -1.7)], -1).reshape(-1, 3)
+    ground = ground[ground[:, 1] < 5.5]  # nothing seen past the wall
+    pts = torch.cat(wall + [ground])
+    return pts + 0.01 * torch.randn(pts.shape, generator=g)
+
+
+def test_both_ways_sees_the_target_standing_in_the_source_free_space():
+    src, tgt = _one_wall()[None], _street(1)[None]
+    mask_s, mask_t = torch.ones(src.shape[:2], dtype=torch.bool), torch.ones(tgt.shape[:2], dtype=torch.bool)
+    T = _shift(0.0)[None, None]
+    one_way = float(FreeSpaceCheck(both_ways=False)(src, mask_s, tgt, mask_t, T))
+    both = float(FreeSpaceCheck()(src, mask_s, tgt, mask_t, T))
+    assert one_way > 0.8  # the source's one wall lies on the target's, nothing in the target's street
+    assert both < 0.6  # the target's other wall stands where the source saw the ground through
+    # both ways, a pose scores as its inverse with the scans swapped
+    a, b = _street(0)[None], _street(1)[None]
+    ma, mb = torch.ones(a.shape[:2], dtype=torch.bool), torch.ones(b.shape[:2], dtype=torch.bool)
+    c, s_ = math.cos(0.3), math.sin(0.3)
+    M = torch.tensor([[c, -s_, 0.0, 2.0], [s_, c, 0.0, -3.0], [0.0, 0.0, 1.0, 0.1], [0.0, 0.0, 0.0, 1.0]])
+    check = FreeSpaceCheck(prior=10.0)
+    forward = check(a, ma, b, mb, torch.stack([M, _shift(8.0)])[None])
+    backward = check(b, mb, a, ma, torch.stack([torch.linalg.inv(M), _shift(-8.0)])[None])
+    assert torch.allclose(forward, backward, atol=0.02), (forward, backward)
