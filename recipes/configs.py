@@ -93,7 +93,8 @@ class RegFormerConfig:
     bev_extent: float = 40.0
     bev_max_shift: float = 16.0
     bev_yaw_range_deg: float = 180.0
-    """Yaw searched within this of the head's (180: the whole circle, the head's yaw is not used)."""
+    """Yaw searched within this of the head's (180: the whole circle; the head's yaw then only
+    sets where the grid of yaws falls, its candidates being that yaw plus whole steps)."""
     bev_yaw_step_deg: float = 1.5
     bev_min_height: float = 0.3
     bev_tilt: str = "ground"

@@ -408,7 +408,9 @@ class BEVSearchRegistration:
     network's coarse pose is searched and its confidence computed (the network then adds its head's learned residual and,
     below its output level, the refiner); both modules and their settings come from the
     weights' own config (ground-levelled, the whole circle of yaws, for the bundled weights).
-    Where the network's output differs from this method's, its learned layers did it.
+    Where the network's output differs from this method's, its learned layers did it (the
+    head's yaw among them: the network's search lays its grid of yaws from it, this method's
+    from zero, so on a pair whose placements are close the two can rank them apart).
 
     Args:
         weights: registered weights whose search to use (None: the bundled ones).

@@ -19,7 +19,8 @@ the search in the levelled frames gives the rest. A pair in which a scan has no 
 (too few cells), and every pair with ``tilt="given"``, keeps the roll and pitch of a given
 rotation (the pose head's) instead. The yaw is searched around the given rotation's yaw:
 within ``yaw_range_deg`` of it, or over the whole circle (``yaw_range_deg >= 180``, the
-default), where the given yaw no longer matters and a scan pair is registered whatever its
+default), where the given yaw only sets where the grid of yaws falls (its candidates are the
+given yaw plus whole steps) and a scan pair is registered whatever its
 relative heading (a turn, a loop, scans taken in opposite directions). The
 result is a coarse pose (within about a cell and a yaw step) for a learned refiner; the layer
 has no parameters and no gradient flows through the search (with the given tilt, the rotation
