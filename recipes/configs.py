@@ -96,6 +96,9 @@ class RegFormerConfig:
     """Yaw searched within this of the head's (180: the whole circle; the head's yaw then only
     sets where the grid of yaws falls, its candidates being that yaw plus whole steps)."""
     bev_yaw_step_deg: float = 1.5
+    bev_yaw_origin: str = "given"
+    """With the whole circle, where the grid of yaws starts: ``given`` (the head's yaw) or ``zero``
+    (the searched pose of a levelled pair then does not depend on the head; ``BEVPoseSearch(yaw_origin=...)``)."""
     bev_min_height: float = 0.3
     bev_tilt: str = "ground"
     """Roll, pitch and height of the search's pose: ``ground`` (from the two scans' ground planes)
@@ -212,6 +215,8 @@ class RegFormerConfig:
             raise ValueError(f"coarse_pose must be 'head' or 'bev_search', got {self.coarse_pose!r}")
         if len(self.refine_start_noise) != 2 or min(self.refine_start_noise) < 0:
             raise ValueError(f"refine_start_noise must be (metres, degrees) >= 0, got {self.refine_start_noise!r}")
+        if self.bev_yaw_origin not in ("given", "zero"):
+            raise ValueError(f"bev_yaw_origin must be 'given' or 'zero', got {self.bev_yaw_origin!r}")
         if self.bev_tilt not in ("ground", "given"):
             raise ValueError(f"bev_tilt must be 'ground' or 'given', got {self.bev_tilt!r}")
         if self.refine_fallback_margin is not None and not (0.0 <= self.refine_fallback_margin <= 1.0):

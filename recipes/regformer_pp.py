@@ -71,7 +71,7 @@ class RegFormer(RegistrationModel, nn.Module):
         self.confidence = PoseConfidence(cell=c.bev_cell, extent=c.bev_extent, min_height=c.bev_min_height)
         self.coarse_search = (
             BEVPoseSearch(cell=c.bev_cell, extent=c.bev_extent, max_shift=c.bev_max_shift,
-                          yaw_range_deg=c.bev_yaw_range_deg, yaw_step_deg=c.bev_yaw_step_deg,
+                          yaw_range_deg=c.bev_yaw_range_deg, yaw_step_deg=c.bev_yaw_step_deg, yaw_origin=c.bev_yaw_origin,
                           min_height=c.bev_min_height, tilt=c.bev_tilt, far_shift=c.bev_far_shift,
                           far_cell=c.bev_far_cell, far_extent=c.bev_far_extent, retry_below=c.bev_retry_below,
                           far_candidates=c.bev_far_candidates,

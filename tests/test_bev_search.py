@@ -377,3 +377,23 @@ def test_a_first_pose_the_judge_scores_low_sends_a_sure_pair_to_the_far_search()
         BEVPoseSearch(far_shift=40.0, judge=PoseConfidence(), retry_confidence=1.5)
     with pytest.raises(ValueError, match="bev_retry_confidence"):
         recipes.create_model("regformer_pp_kitti_bev", bev_retry_confidence=0.3)  # judged by the overlap
+
+
+def test_a_grid_from_zero_does_not_depend_on_the_given_yaw():
+    src, tgt, T = _pair(23, 37.3, (5.0, -3.0))
+    turned = matrix_to_quat(_rz(14.1)[None])  # a head's yaw, 14.1 degrees off the identity
+    zero = BEVPoseSearch(yaw_origin="zero")
+    a, b = _run(zero, src, tgt), _run(zero, src, tgt, turned)
+    assert torch.equal(a.q, b.q) and torch.equal(a.t, b.t)  # the same grid, the same placement
+    assert rre_deg(quat_to_matrix(a.q), T[None, :3, :3]) < 1.0 and (a.t[0, :2] - T[:2, 3]).norm() < 0.5
+    # from the given yaw the grid moves with it (the candidates are that yaw plus whole steps)
+    given = BEVPoseSearch()
+    c, d = _run(given, src, tgt), _run(given, src, tgt, turned)
+    assert not torch.equal(c.q, d.q)
+    with pytest.raises(ValueError, match="yaw_origin"):
+        BEVPoseSearch(yaw_origin="north")
+    with pytest.raises(ValueError, match="whole circle"):
+        BEVPoseSearch(yaw_origin="zero", yaw_range_deg=10.0)
+    model = recipes.create_model("regformer_pp_kitti_bev", pretrained=False, bev_yaw_origin="zero")
+    assert model.coarse_search.yaw_origin == "zero"
+    assert recipes.create_model("regformer_pp_kitti_bev", pretrained=False).coarse_search.yaw_origin == "given"

@@ -235,6 +235,9 @@ class BEVPoseSearch(nn.Module):
             judge, the pick chooses among every pair's candidates.
         pick_below: with a judge and a pick, the pick chooses among the candidates of the pairs
             whose best candidate the judge scores below this (1: every pair; 0: none).
+        yaw_origin: with the whole circle, where its grid of yaws starts: ``"given"`` (the given
+            rotation's yaw plus whole steps) or ``"zero"`` (whole steps from zero, so that the
+            searched pose of a levelled pair does not depend on the given rotation at all).
 
     ``forward(src_xyz (B, N, 3), src_mask (B, N), tgt_xyz (B, M, 3), tgt_mask (B, M), q (B, 4))``
     returns a :class:`BEVSearchOutput` ``(q (B, 4), t (B, 3), score (B,))`` such that
@@ -248,8 +251,15 @@ class BEVPoseSearch(nn.Module):
                  yaw_range_deg: float = 180.0, yaw_step_deg: float = 1.5, min_height: float = 0.3,
                  tilt: str = "ground", far_shift: float = 0.0, far_cell: float = 2.0, far_extent: float = 60.0,
                  retry_below: float = 0.5, far_candidates: int = 6, judge: nn.Module | None = None,
-                 retry_confidence: float = 0.0, pick: nn.Module | None = None, pick_below: float = 1.0) -> None:
+                 retry_confidence: float = 0.0, pick: nn.Module | None = None, pick_below: float = 1.0,
+                 yaw_origin: str = "given") -> None:
         super().__init__()
+        if yaw_origin not in ("given", "zero"):
+            raise ValueError(f"BEVPoseSearch: yaw_origin must be 'given' or 'zero', got {yaw_origin!r}")
+        if yaw_origin == "zero" and yaw_range_deg < 180.0:
+            raise ValueError(f"BEVPoseSearch: yaw_origin='zero' needs the whole circle (yaw_range_deg >= 180), "
+                             f"got yaw_range_deg={yaw_range_deg}")
+        self.yaw_origin = yaw_origin
         if not 0.0 <= pick_below <= 1.0:
             raise ValueError(f"BEVPoseSearch: pick_below must be in [0, 1], got {pick_below}")
         self.pick_below = float(pick_below)
@@ -301,7 +311,8 @@ class BEVPoseSearch(nn.Module):
                f"far_extent={self.far_extent}, retry_below={self.retry_below}, far_candidates={self.far_candidates}"
                if self.far_shift_cells else "")
         return (f"cell={self.cell}, extent={self.extent}, max_shift={self.shift_cells * self.cell}, "
-                f"yaw_candidates={self.yaw_offsets.numel()}, min_height={self.min_height}, tilt={self.tilt}{far}")
+                f"yaw_candidates={self.yaw_offsets.numel()}, yaw_origin={self.yaw_origin}, min_height={self.min_height}, "
+                f"tilt={self.tilt}{far}")
 
     def _correlate(self, smap: Tensor, tmap: Tensor, yaw: Tensor, offsets: Tensor, *, cell: float, shift_cells: int,
                    circular: bool, centre: Tensor | None = None, top: int = 1) -> _Placement:
@@ -391,7 +402,8 @@ class BEVPoseSearch(nn.Module):
                                src, src_mask, tgt, tgt_mask)
         m = self.far_margin
         inner = (slice(None), slice(m, smap.shape[1] - m), slice(m, smap.shape[2] - m))
-        found = self._correlate(smap[inner], tmap[inner], yaw, self.yaw_offsets, cell=self.cell,
+        grid = torch.zeros_like(yaw) if self.yaw_origin == "zero" else yaw  # where the yaw candidates start
+        found = self._correlate(smap[inner], tmap[inner], grid, self.yaw_offsets, cell=self.cell,
                                 shift_cells=self.shift_cells, circular=self.full_circle)
         psi, shift, best = found.psi, found.shift, found.best
         if self.far_shift_cells:
@@ -411,7 +423,7 @@ class BEVPoseSearch(nn.Module):
                 unsure[sure] = judged(sure, psi[sure, None], shift[sure, None], self.judge)[:, 0] < self.retry_confidence
             unsure = unsure.nonzero().squeeze(1)
             if unsure.numel():
-                far = self._far(smap[unsure], tmap[unsure], yaw[unsure])  # (U, K)
+                far = self._far(smap[unsure], tmap[unsure], grid[unsure])  # (U, K)
                 # the candidates: the first search's placement, then the far search's
                 cand = _Placement(*(torch.cat([a[unsure, None], b], 1) for a, b in zip(found, far)))  # (U, K + 1)
                 if self.judge is None and self.pick is None:  # the most structure laid onto itself (the first on a tie)
