@@ -408,19 +408,23 @@ class BEVPoseSearch(nn.Module):
         psi, shift, best = found.psi, found.shift, found.best
         if self.far_shift_cells:
 
-            def judged(idx: Tensor, psi: Tensor, shift: Tensor, judge: nn.Module) -> Tensor:
-                """A judge's scores of (n, K) placements of the pairs ``idx`` (n,) -> (n, K)."""
+            def poses(idx: Tensor, psi: Tensor, shift: Tensor) -> Tensor:
+                """The (n, K, 4, 4) source -> target poses of (n, K) placements of the pairs ``idx`` (n,)."""
                 n, K = psi.shape
                 rep = lambda x: x[idx].repeat_interleave(K, 0)  # noqa: E731
                 T = _transform(*_levelled_pose(psi.reshape(-1), shift.reshape(-1, 2), rep(src_level), rep(tgt_level),
                                                rep(height)))
-                return judge(src_xyz[idx].float(), src_mask[idx], tgt_xyz[idx].float(), tgt_mask[idx],
-                             T.view(n, K, 4, 4))
+                return T.view(n, K, 4, 4)
+
+            def judged(idx: Tensor, T: Tensor, judge: nn.Module) -> Tensor:
+                """A judge's (n, K) scores of the (n, K, 4, 4) poses ``T`` of the pairs ``idx`` (n,)."""
+                return judge(src_xyz[idx].float(), src_mask[idx], tgt_xyz[idx].float(), tgt_mask[idx], T)
 
             unsure = found.normalised < self.retry_below
             if self.retry_confidence > 0 and not bool(unsure.all()):
                 sure = (~unsure).nonzero().squeeze(1)
-                unsure[sure] = judged(sure, psi[sure, None], shift[sure, None], self.judge)[:, 0] < self.retry_confidence
+                first = poses(sure, psi[sure, None], shift[sure, None])
+                unsure[sure] = judged(sure, first, self.judge)[:, 0] < self.retry_confidence
             unsure = unsure.nonzero().squeeze(1)
             if unsure.numel():
                 far = self._far(smap[unsure], tmap[unsure], grid[unsure])  # (U, K)
@@ -429,12 +433,13 @@ class BEVPoseSearch(nn.Module):
                 if self.judge is None and self.pick is None:  # the most structure laid onto itself (the first on a tie)
                     pick = cand.normalised.argmax(1)
                 else:
-                    scores = judged(unsure, cand.psi, cand.shift, self.judge if self.judge is not None else self.pick)
+                    T = poses(unsure, cand.psi, cand.shift)  # (U, K + 1, 4, 4), for the judge and the pick
+                    scores = judged(unsure, T, self.judge if self.judge is not None else self.pick)
                     pick = scores.argmax(1)
                     if self.pick is not None and self.judge is not None:  # the pick where the judge is unsure
                         doubt = (scores.max(1).values < self.pick_below).nonzero().squeeze(1)
                         if doubt.numel():
-                            pick[doubt] = judged(unsure[doubt], cand.psi[doubt], cand.shift[doubt], self.pick).argmax(1)
+                            pick[doubt] = judged(unsure[doubt], T[doubt], self.pick).argmax(1)
                 u = torch.arange(unsure.numel(), device=pick.device)
                 psi, shift, best = psi.clone(), shift.clone(), best.clone()
                 psi[unsure], shift[unsure], best[unsure] = cand.psi[u, pick], cand.shift[u, pick], cand.best[u, pick]
