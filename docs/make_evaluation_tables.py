@@ -40,8 +40,8 @@ sys.path.insert(0, str(ROOT))
 
 from lidarreg.evaluation.baselines import estimate  # noqa: E402
 from lidarreg.evaluation.harness import evaluate, get_method, open_kitti  # noqa: E402
-from lidarreg.evaluation.hard_set import (CALIBRATION_SEEDS, SECOND_TEST_SEEDS, TEST_SEEDS,  # noqa: E402
-                                         THIRD_TEST_SEEDS, hard_pairs)
+from lidarreg.evaluation.hard_set import (CALIBRATION_SEEDS, FOURTH_TEST_SEEDS, SECOND_TEST_SEEDS,  # noqa: E402
+                                         TEST_SEEDS, THIRD_TEST_SEEDS, hard_pairs)
 from lidarreg.evaluation.metrics import registration_errors, summarize_confidence  # noqa: E402
 
 METHODS = (("bundled network", "pretrained"), ("BEV search alone", "bev-search"))
@@ -74,7 +74,8 @@ def hard(cache: Path) -> None:
     print("|---|---|---|---|---|---|---|")
     kinds: dict[str, dict] = {}
     sets = (("calibration (6000-6003)", CALIBRATION_SEEDS), ("held out (6100-6103)", TEST_SEEDS),
-            ("second held out (6300-6303)", SECOND_TEST_SEEDS), ("third held out (6400-6403)", THIRD_TEST_SEEDS))
+            ("second held out (6300-6303)", SECOND_TEST_SEEDS), ("third held out (6400-6403)", THIRD_TEST_SEEDS),
+            ("fourth held out (7000-7010)", FOURTH_TEST_SEEDS))
     methods = [(label, get_method(spec)) for label, spec in METHODS]  # the weights read once
     for set_name, seeds in sets:
         pairs = hard_pairs(seeds, cache_dir=cache / "hard")

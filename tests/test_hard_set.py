@@ -8,13 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from lidarreg.evaluation.hard_set import CALIBRATION_SEEDS, SECOND_TEST_SEEDS, TEST_SEEDS, THIRD_TEST_SEEDS, hard_pairs
+from lidarreg.evaluation.hard_set import (CALIBRATION_SEEDS, FOURTH_TEST_SEEDS, SECOND_TEST_SEEDS, TEST_SEEDS,
+                                         THIRD_TEST_SEEDS, hard_pairs)
 from lidarreg.layers.confidence import DEFAULT_THRESHOLD, PoseConfidence
 
 
 def test_the_sets_share_no_seed_with_each_other_or_with_the_other_drives():
     sets = [set(normal) | set(sparse)
-            for normal, sparse in (CALIBRATION_SEEDS, TEST_SEEDS, SECOND_TEST_SEEDS, THIRD_TEST_SEEDS)]
+            for normal, sparse in (CALIBRATION_SEEDS, TEST_SEEDS, SECOND_TEST_SEEDS, THIRD_TEST_SEEDS,
+                                   FOURTH_TEST_SEEDS)]
     assert all(a.isdisjoint(b) for i, a in enumerate(sets) for b in sets[i + 1:])
     others = set(range(2000, 2010)) | set(range(1000, 1005)) | {4242, 6200, 6500, 6600}  # validation, card and demo, docs' drives
     assert all(s.isdisjoint(others) for s in sets)
@@ -22,7 +24,7 @@ def test_the_sets_share_no_seed_with_each_other_or_with_the_other_drives():
 
 @pytest.fixture(scope="module")
 def small_set():
-    return hard_pairs(((7001, 7002), (7003,)), gaps=(10,))
+    return hard_pairs(((7101, 7102), (7103,)), gaps=(10,))
 
 
 def test_every_kind_in_both_orders_with_its_truth(small_set):

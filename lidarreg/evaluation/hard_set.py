@@ -16,8 +16,9 @@ Seeds are used for nothing else in the project (training draws 62-bit world seed
 validation 2000-2009, the demo 1000, the card 1000-1004): :data:`CALIBRATION_SEEDS` choose
 the confidence threshold, :data:`TEST_SEEDS` are held out to check it, and
 :data:`SECOND_TEST_SEEDS` are a second held-out set, drawn after the confidence's settings were
-chosen, and :data:`THIRD_TEST_SEEDS` a third, drawn after the refinement's fallback and the far
-search's retry were chosen (docs/evaluation.md).
+chosen, :data:`THIRD_TEST_SEEDS` a third, drawn after the refinement's fallback and the far
+search's retry were chosen, and :data:`FOURTH_TEST_SEEDS` a fourth, of eight normal drives and
+three sparse ones, drawn after every setting of the bundled network was chosen (docs/evaluation.md).
 Scans are cached on disk (``cache_dir``) as the training's scan cache.
 """
 
@@ -32,8 +33,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-__all__ = ["CALIBRATION_SEEDS", "GAPS", "HardPair", "SECOND_TEST_SEEDS", "SPARSE_WORLD", "TEST_SEEDS", "THIRD_TEST_SEEDS",
-           "hard_pairs"]
+__all__ = ["CALIBRATION_SEEDS", "FOURTH_TEST_SEEDS", "GAPS", "HardPair", "SECOND_TEST_SEEDS", "SPARSE_WORLD", "TEST_SEEDS",
+           "THIRD_TEST_SEEDS", "hard_pairs"]
 
 #: (normal drives, drives of the sparse city) of the calibration: they chose the threshold
 CALIBRATION_SEEDS: tuple[tuple[int, ...], tuple[int, ...]] = ((6000, 6001, 6002), (6003,))
@@ -45,6 +46,10 @@ SECOND_TEST_SEEDS: tuple[tuple[int, ...], tuple[int, ...]] = ((6300, 6301, 6302)
 #: a third held-out set, drawn after the refinement's fallback and the far search's retry by the
 #: confidence were chosen (on the calibration drives; the second set's failures had prompted them)
 THIRD_TEST_SEEDS: tuple[tuple[int, ...], tuple[int, ...]] = ((6400, 6401, 6402), (6403,))
+#: a fourth held-out set, larger (eight normal drives, three of the sparse city), drawn after every
+#: setting of the bundled network and of the confidence was chosen
+FOURTH_TEST_SEEDS: tuple[tuple[int, ...], tuple[int, ...]] = ((7000, 7001, 7002, 7003, 7004, 7005, 7006, 7007),
+                                                              (7008, 7009, 7010))
 #: frame gaps of the ``gap-K`` pairs
 GAPS: tuple[int, ...] = (10, 20, 40, 60, 80)
 #: the anchor frames of every drive's gaps
