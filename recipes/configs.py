@@ -114,6 +114,11 @@ class RegFormerConfig:
     """With ``bev_far_judge = "confidence"``, the far search also runs where the confidence of the
     first search's pose is below this (0: by ``bev_retry_below`` alone; ``BEVPoseSearch(retry_confidence=...)``)."""
     bev_far_candidates: int = 6
+    bev_far_free_candidates: int = 0
+    """The far search also refines this many placements ranked by their overlap less
+    ``bev_far_free_weight`` times the source structure laid in the target's seen free space
+    (0: none; ``BEVPoseSearch(far_free_candidates=...)``)."""
+    bev_far_free_weight: float = 0.25
     bev_far_judge: str = "overlap"
     """How the far search chooses among its candidates and the first search's result:
     ``overlap`` (the most structure laid onto itself), ``confidence`` (the best-scored by the

@@ -397,3 +397,52 @@ def test_a_grid_from_zero_does_not_depend_on_the_given_yaw():
     model = recipes.create_model("regformer_pp_kitti_bev", pretrained=False, bev_yaw_origin="zero")
     assert model.coarse_search.yaw_origin == "zero"
     assert recipes.create_model("regformer_pp_kitti_bev", pretrained=False).coarse_search.yaw_origin == "given"
+
+
+def test_the_free_space_candidates_follow_the_far_candidates():
+    src, tgt, T = _pair(7, 12.0, (28.0, 6.0))
+    far_from_truth = lambda M: -(M[:, :2, 3] - T[:2, 3]).norm(dim=1)  # noqa: E731
+    seen = {}
+    for n, w in ((0, 0.25), (2, 0.25), (2, 0.0)):
+        judge = _Judge(far_from_truth)
+        search = BEVPoseSearch(far_shift=40.0, far_cell=1.0, judge=judge, far_free_candidates=n, far_free_weight=w)
+        assert ("far_free_candidates=2" in repr(search)) == (n == 2)
+        _run(search, src, tgt)
+        (seen[n, w],) = judge.seen
+    base, more, unweighted = seen[0, 0.25][0], seen[2, 0.25][0], seen[2, 0.0][0]
+    assert base.shape == (7, 4, 4) and more.shape == (9, 4, 4)
+    assert torch.equal(more[:7], base)  # the first search's and the far search's six, bit for bit
+    # without a weight the second ranking is the overlap's: its two best are the far search's two best
+    assert torch.equal(unweighted[7:], base[1:3])
+    assert far_from_truth(more[7:8]) > -0.5  # here the right placement is the best of both rankings
+    with pytest.raises(ValueError, match="far_free_candidates"):
+        BEVPoseSearch(far_free_candidates=-1)
+
+
+def test_the_free_space_ranking_is_the_overlap_less_the_weighted_free_cells():
+    g = torch.Generator().manual_seed(0)
+    smap = (torch.rand(1, 12, 12, generator=g) < 0.3).float()
+    tmap = (torch.rand(1, 12, 12, generator=g) < 0.3).float()
+    free = (torch.rand(1, 12, 12, generator=g) < 0.5) & (tmap == 0)
+    search = BEVPoseSearch(far_free_weight=0.6)
+    offsets = torch.linspace(-math.pi, math.pi, 9)[:-1]
+    yaw = torch.zeros(1)
+    from lidarreg.layers.bev_search import rotate_structure_map
+
+    moved = rotate_structure_map(smap, yaw[:, None] + offsets[None])[0] > 0  # (Y, G, G)
+    S, G = 3, 12
+    naive = torch.full((8, 2 * S + 1, 2 * S + 1), -1e9)
+    for y in range(8):
+        for i in range(-S, S + 1):
+            for j in range(-S, S + 1):
+                lay = torch.zeros(G, G, dtype=torch.bool)  # the moved source shifted by (i, j) cells
+                lay[max(i, 0):G + min(i, 0), max(j, 0):G + min(j, 0)] = moved[y, max(-i, 0):G - max(i, 0),
+                                                                             max(-j, 0):G - max(j, 0)]
+                naive[y, i + S, j + S] = (lay & (tmap[0] > 0)).sum() - 0.6 * (lay & free[0]).sum()
+    found = search._correlate(smap, tmap, yaw, offsets, cell=1.0, shift_cells=S, circular=True, free=free)
+    y, i, j = np.unravel_index(int(naive.argmax()), naive.shape)
+    assert math.isclose(float(found.psi[0]), float(offsets[y]), abs_tol=math.radians(45) * 0.5)
+    assert torch.allclose(found.shift[0], torch.tensor([i - S, j - S], dtype=torch.float32), atol=0.5)
+    plain = search._correlate(smap, tmap, yaw, offsets, cell=1.0, shift_cells=S, circular=True)
+    assert not torch.allclose(found.shift, plain.shift, atol=1.0)  # the free cells moved the best placement
+    assert float(found.best[0]) <= float(plain.best[0])  # its best is the overlap of its own placement

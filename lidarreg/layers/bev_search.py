@@ -235,6 +235,13 @@ class BEVPoseSearch(nn.Module):
             judge, the pick chooses among every pair's candidates.
         pick_below: with a judge and a pick, the pick chooses among the candidates of the pairs
             whose best candidate the judge scores below this (1: every pair; 0: none).
+        far_free_candidates: the far search also refines the peaks of this many best coarse yaws
+            of a second correlation, the overlap less ``far_free_weight`` times the source
+            structure it lays where the target's sensor saw free space (:func:`seen_free_map`,
+            on the levelled target): from far the right placement often lays less structure
+            onto the target than a wrong one a street off, but little into its free space
+            (0: none).
+        far_free_weight: the weight of the free-space cells in that correlation.
         yaw_origin: with the whole circle, where its grid of yaws starts: ``"given"`` (the given
             rotation's yaw plus whole steps) or ``"zero"`` (whole steps from zero, so that the
             searched pose of a levelled pair does not depend on the given rotation at all).
@@ -252,8 +259,12 @@ class BEVPoseSearch(nn.Module):
                  tilt: str = "ground", far_shift: float = 0.0, far_cell: float = 2.0, far_extent: float = 60.0,
                  retry_below: float = 0.5, far_candidates: int = 6, judge: nn.Module | None = None,
                  retry_confidence: float = 0.0, pick: nn.Module | None = None, pick_below: float = 1.0,
-                 yaw_origin: str = "given") -> None:
+                 yaw_origin: str = "given", far_free_candidates: int = 0, far_free_weight: float = 0.25) -> None:
         super().__init__()
+        if int(far_free_candidates) < 0 or far_free_weight < 0:
+            raise ValueError(f"BEVPoseSearch: far_free_candidates and far_free_weight must be non-negative, got "
+                             f"far_free_candidates={far_free_candidates}, far_free_weight={far_free_weight}")
+        self.far_free_candidates, self.far_free_weight = int(far_free_candidates), float(far_free_weight)
         if yaw_origin not in ("given", "zero"):
             raise ValueError(f"BEVPoseSearch: yaw_origin must be 'given' or 'zero', got {yaw_origin!r}")
         if yaw_origin == "zero" and yaw_range_deg < 180.0:
@@ -309,24 +320,31 @@ class BEVPoseSearch(nn.Module):
     def extra_repr(self) -> str:
         far = (f", far_shift={self.far_shift_cells * self.far_cell}, far_cell={self.far_cell}, "
                f"far_extent={self.far_extent}, retry_below={self.retry_below}, far_candidates={self.far_candidates}"
+               + (f", far_free_candidates={self.far_free_candidates}, far_free_weight={self.far_free_weight}"
+                  if self.far_free_candidates else "")
                if self.far_shift_cells else "")
         return (f"cell={self.cell}, extent={self.extent}, max_shift={self.shift_cells * self.cell}, "
                 f"yaw_candidates={self.yaw_offsets.numel()}, yaw_origin={self.yaw_origin}, min_height={self.min_height}, "
                 f"tilt={self.tilt}{far}")
 
     def _correlate(self, smap: Tensor, tmap: Tensor, yaw: Tensor, offsets: Tensor, *, cell: float, shift_cells: int,
-                   circular: bool, centre: Tensor | None = None, top: int = 1) -> _Placement:
+                   circular: bool, centre: Tensor | None = None, top: int = 1,
+                   free: Tensor | None = None) -> _Placement:
         """The best levelled motions of (B, G, G) structure maps of ``cell``-sized cells: yaws
         ``yaw + offsets``, shifts within ``shift_cells`` cells of ``centre`` ((B, 2) whole cells,
         None: zero). ``top > 1``: the best placement of each of the ``top`` best yaws (at least
-        three steps apart), (B, top) fields."""
+        three steps apart), (B, top) fields. ``free`` ((B, G, G) bool, the target's seen free
+        cells): the placements are ranked by the overlap less ``far_free_weight`` times the
+        source cells laid on them (``best`` and ``normalised`` stay the overlap's)."""
         B, G = smap.shape[0], smap.shape[-1]
         c, S = cell, shift_cells
         psi = yaw[:, None] + offsets[None]  # (B, Y)
         Y = psi.shape[1]
         # count, for every yaw and shift, the rotated source cells that land on target structure
         # (exact integer counts: the sparse kernel visits the ~10 % set cells only)
-        score = shift_overlap(tmap > 0, rotate_structure_map(smap, psi, centre), S).float()  # (B, Y, 2S+1, 2S+1)
+        moved = rotate_structure_map(smap, psi, centre)
+        overlap = shift_overlap(tmap > 0, moved, S).float()  # (B, Y, 2S+1, 2S+1)
+        score = overlap if free is None else overlap - self.far_free_weight * shift_overlap(free, moved, S).float()
         per_yaw, arg = score.flatten(2).max(2)  # (B, Y)
         if top == 1:
             best, yi = per_yaw.max(1)
@@ -353,21 +371,30 @@ class BEVPoseSearch(nn.Module):
         off = torch.zeros(B, 2, device=score.device, dtype=torch.long) if centre is None else centre
         shift = torch.stack([(si - S + off[:, :1]).float() + di, (sj - S + off[:, 1:]).float() + dj], -1) * c
         step = offsets[1] - offsets[0] if Y > 1 else offsets.new_zeros(())
-        best = score[bf, yf, sif, sjf].view(B, K)
+        best = overlap[bf, yf, sif, sjf].view(B, K)
         smaller = torch.minimum(smap.flatten(1).sum(1), tmap.flatten(1).sum(1)).clamp_min(1.0)[:, None]
         out = _Placement(yaw[:, None] + offsets[yi] + dy * step, shift, best, best / smaller)
         return out if top > 1 else _Placement(*(v[:, 0] for v in out))
 
-    def _far(self, smap: Tensor, tmap: Tensor, yaw: Tensor) -> _Placement:
+    def _far(self, smap: Tensor, tmap: Tensor, yaw: Tensor, free: Tensor | None = None) -> _Placement:
         """The far search on (B, G, G) fine maps over ``[-far_extent, far_extent)``: the whole
         circle on the coarse maps (``far_cell``, max-pooled), then the fine maps around each of
-        the best coarse yaws' peaks: the fine placement of each, (B, K) fields."""
+        the best coarse yaws' peaks: the fine placement of each, (B, K) fields. ``free`` ((B, G, G)
+        bool, the target's seen free cells, with ``far_free_candidates``): the peaks of the
+        best yaws of the correlation that counts them against a placement follow."""
         f = self.far_pool
         coarse_s = torch.nn.functional.max_pool2d(smap[:, None], f)[:, 0]
         coarse_t = torch.nn.functional.max_pool2d(tmap[:, None], f)[:, 0]
         K = self.far_candidates
         coarse = self._correlate(coarse_s, coarse_t, yaw, self.far_yaw_offsets, cell=self.cell * f,
                                  shift_cells=self.far_shift_cells, circular=True, top=K)  # (B, K)
+        if free is not None and self.far_free_candidates:  # a coarse cell is free where all its cells are
+            coarse_free = -torch.nn.functional.max_pool2d(-free[:, None].float(), f)[:, 0] > 0
+            more = self._correlate(coarse_s, coarse_t, yaw, self.far_yaw_offsets, cell=self.cell * f,
+                                   shift_cells=self.far_shift_cells, circular=True, top=self.far_free_candidates,
+                                   free=coarse_free)
+            coarse = _Placement(*(torch.cat([a, b if b.dim() == a.dim() else b.unsqueeze(1)], 1)
+                                  for a, b in zip(coarse, more)))  # one peak: (B,) fields, made (B, 1)
         B = smap.shape[0]
         K = coarse.psi.shape[1]
         rep = lambda x: x.repeat_interleave(K, 0)  # noqa: E731
@@ -427,7 +454,11 @@ class BEVPoseSearch(nn.Module):
                 unsure[sure] = judged(sure, first, self.judge)[:, 0] < self.retry_confidence
             unsure = unsure.nonzero().squeeze(1)
             if unsure.numel():
-                far = self._far(smap[unsure], tmap[unsure], grid[unsure])  # (U, K)
+                free = None
+                if self.far_free_candidates:  # the target's seen free space, on the far maps' grid
+                    free = seen_free_map(tgt[unsure], tgt_mask[unsure], cell=self.cell,
+                                         extent=extent) & ~(tmap[unsure] > 0)
+                far = self._far(smap[unsure], tmap[unsure], grid[unsure], free)  # (U, K)
                 # the candidates: the first search's placement, then the far search's
                 cand = _Placement(*(torch.cat([a[unsure, None], b], 1) for a, b in zip(found, far)))  # (U, K + 1)
                 if self.judge is None and self.pick is None:  # the most structure laid onto itself (the first on a tie)
