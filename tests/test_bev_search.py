@@ -415,6 +415,9 @@ def test_the_free_space_candidates_follow_the_far_candidates():
     # without a weight the second ranking is the overlap's: its two best are the far search's two best
     assert torch.equal(unweighted[7:], base[1:3])
     assert far_from_truth(more[7:8]) > -0.5  # here the right placement is the best of both rankings
+    judge = _Judge(far_from_truth)  # one candidate of each ranking: (1, 3) candidates
+    _run(BEVPoseSearch(far_shift=40.0, far_cell=1.0, judge=judge, far_candidates=1, far_free_candidates=1), src, tgt)
+    assert judge.seen[0].shape == (1, 3, 4, 4) and torch.equal(judge.seen[0][0, 1:], more[[1, 7]])
     with pytest.raises(ValueError, match="far_free_candidates"):
         BEVPoseSearch(far_free_candidates=-1)
 
@@ -428,17 +431,11 @@ def test_the_free_space_ranking_is_the_overlap_less_the_weighted_free_cells():
     offsets = torch.linspace(-math.pi, math.pi, 9)[:-1]
     yaw = torch.zeros(1)
     from lidarreg.layers.bev_search import rotate_structure_map
+    from lidarreg_ops.reference.shift_overlap import shift_overlap  # the dense convolution (tests/test_shift_overlap.py)
 
-    moved = rotate_structure_map(smap, yaw[:, None] + offsets[None])[0] > 0  # (Y, G, G)
-    S, G = 3, 12
-    naive = torch.full((8, 2 * S + 1, 2 * S + 1), -1e9)
-    for y in range(8):
-        for i in range(-S, S + 1):
-            for j in range(-S, S + 1):
-                lay = torch.zeros(G, G, dtype=torch.bool)  # the moved source shifted by (i, j) cells
-                lay[max(i, 0):G + min(i, 0), max(j, 0):G + min(j, 0)] = moved[y, max(-i, 0):G - max(i, 0),
-                                                                             max(-j, 0):G - max(j, 0)]
-                naive[y, i + S, j + S] = (lay & (tmap[0] > 0)).sum() - 0.6 * (lay & free[0]).sum()
+    moved = rotate_structure_map(smap, yaw[:, None] + offsets[None])  # (1, Y, G, G)
+    S = 3
+    naive = (shift_overlap(tmap > 0, moved, S) - 0.6 * shift_overlap(free, moved, S))[0]  # (Y, 2S + 1, 2S + 1)
     found = search._correlate(smap, tmap, yaw, offsets, cell=1.0, shift_cells=S, circular=True, free=free)
     y, i, j = np.unravel_index(int(naive.argmax()), naive.shape)
     assert math.isclose(float(found.psi[0]), float(offsets[y]), abs_tol=math.radians(45) * 0.5)

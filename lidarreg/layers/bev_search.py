@@ -328,12 +328,12 @@ class BEVPoseSearch(nn.Module):
                 f"tilt={self.tilt}{far}")
 
     def _correlate(self, smap: Tensor, tmap: Tensor, yaw: Tensor, offsets: Tensor, *, cell: float, shift_cells: int,
-                   circular: bool, centre: Tensor | None = None, top: int = 1,
+                   circular: bool, centre: Tensor | None = None, top: int | None = None,
                    free: Tensor | None = None) -> _Placement:
         """The best levelled motions of (B, G, G) structure maps of ``cell``-sized cells: yaws
         ``yaw + offsets``, shifts within ``shift_cells`` cells of ``centre`` ((B, 2) whole cells,
-        None: zero). ``top > 1``: the best placement of each of the ``top`` best yaws (at least
-        three steps apart), (B, top) fields. ``free`` ((B, G, G) bool, the target's seen free
+        None: zero): the best placement, (B,) fields. ``top``: the best placement of each of the
+        ``top`` best yaws (at least three steps apart), (B, top) fields. ``free`` ((B, G, G) bool, the target's seen free
         cells): the placements are ranked by the overlap less ``far_free_weight`` times the
         source cells laid on them (``best`` and ``normalised`` stay the overlap's)."""
         B, G = smap.shape[0], smap.shape[-1]
@@ -346,7 +346,7 @@ class BEVPoseSearch(nn.Module):
         overlap = shift_overlap(tmap > 0, moved, S).float()  # (B, Y, 2S+1, 2S+1)
         score = overlap if free is None else overlap - self.far_free_weight * shift_overlap(free, moved, S).float()
         per_yaw, arg = score.flatten(2).max(2)  # (B, Y)
-        if top == 1:
+        if top is None or top == 1:
             best, yi = per_yaw.max(1)
             yi = yi[:, None]
         else:  # the best yaws, each suppressing its neighbours (within two steps, circularly)
@@ -374,7 +374,7 @@ class BEVPoseSearch(nn.Module):
         best = overlap[bf, yf, sif, sjf].view(B, K)
         smaller = torch.minimum(smap.flatten(1).sum(1), tmap.flatten(1).sum(1)).clamp_min(1.0)[:, None]
         out = _Placement(yaw[:, None] + offsets[yi] + dy * step, shift, best, best / smaller)
-        return out if top > 1 else _Placement(*(v[:, 0] for v in out))
+        return out if top is not None else _Placement(*(v[:, 0] for v in out))
 
     def _far(self, smap: Tensor, tmap: Tensor, yaw: Tensor, free: Tensor | None = None) -> _Placement:
         """The far search on (B, G, G) fine maps over ``[-far_extent, far_extent)``: the whole
@@ -393,8 +393,7 @@ class BEVPoseSearch(nn.Module):
             more = self._correlate(coarse_s, coarse_t, yaw, self.far_yaw_offsets, cell=self.cell * f,
                                    shift_cells=self.far_shift_cells, circular=True, top=self.far_free_candidates,
                                    free=coarse_free)
-            coarse = _Placement(*(torch.cat([a, b if b.dim() == a.dim() else b.unsqueeze(1)], 1)
-                                  for a, b in zip(coarse, more)))  # one peak: (B,) fields, made (B, 1)
+            coarse = _Placement(*(torch.cat([a, b], 1) for a, b in zip(coarse, more)))
         B = smap.shape[0]
         K = coarse.psi.shape[1]
         rep = lambda x: x.repeat_interleave(K, 0)  # noqa: E731
