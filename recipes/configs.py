@@ -137,6 +137,10 @@ class RegFormerConfig:
     bev_free_space_both_ways: bool = True
     """The free-space check also moves the target onto the source by the inverse pose
     (``FreeSpaceCheck(both_ways=...)``; False: the moved source against the target's free space)."""
+    bev_free_space_extent: float | None = None
+    """Half side of the free-space check's maps (m; ``FreeSpaceCheck(extent=...)``; None:
+    ``bev_extent``). The far search's extent, ``bev_far_extent``, lets it see the structure of
+    pairs tens of metres apart that lies beyond ``bev_extent`` of the target's sensor."""
     head_mlp: tuple[int, ...] = (128, 64)
     refine_windows: tuple[tuple[int, int], ...] = ((11, 41), (7, 25), (5, 15))
     refine_k_target: tuple[int, ...] = (10, 6, 6)
@@ -228,6 +232,8 @@ class RegFormerConfig:
             raise ValueError(f"refine_fallback_margin must be None or in [0, 1], got {self.refine_fallback_margin!r}")
         if self.bev_far_judge not in ("overlap", "confidence", "free_space"):
             raise ValueError(f"bev_far_judge must be 'overlap', 'confidence' or 'free_space', got {self.bev_far_judge!r}")
+        if self.bev_free_space_extent is not None and not self.bev_free_space_extent > 0:
+            raise ValueError(f"bev_free_space_extent must be None or positive, got {self.bev_free_space_extent!r}")
         if not 0.0 <= self.bev_pick_below <= 1.0 or not self.bev_free_space_prior > 0:
             raise ValueError(f"bev_pick_below must be in [0, 1] and bev_free_space_prior positive, got "
                              f"{self.bev_pick_below!r}, {self.bev_free_space_prior!r}")

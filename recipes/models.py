@@ -86,6 +86,7 @@ VARIANTS = [
      dict(coarse_pose="bev_search", refine_residual="procrustes", refine_solver="point_to_plane",
           refine_planes="input", refine_robust_scale=(0.15, 0.3, 0.6), refine_area_range=(5.0, 5.0, 5.0),
           bev_far_judge="free_space", bev_pick_below=0.25, bev_free_space_prior=10.0, bev_free_space_both_ways=True,
+          bev_free_space_extent=60.0, bev_far_free_candidates=1,
           bev_retry_confidence=0.3,
           bev_far_candidates=24, bev_far_cell=1.0, refine_fallback_margin=0.05, refine_max_step=(1.0, 2.0),
           refine_match_radius=(0.5, 1.0, 2.0), refine_match_tangent=0.05,

@@ -78,7 +78,9 @@ class RegFormer(RegistrationModel, nn.Module):
                           far_free_weight=c.bev_far_free_weight,
                           judge=self.confidence if c.bev_far_judge in ("confidence", "free_space") else None,
                           retry_confidence=c.bev_retry_confidence,
-                          pick=(FreeSpaceCheck(cell=c.bev_cell, extent=c.bev_extent, min_height=c.bev_min_height,
+                          pick=(FreeSpaceCheck(cell=c.bev_cell, min_height=c.bev_min_height,
+                                               extent=c.bev_extent if c.bev_free_space_extent is None
+                                               else c.bev_free_space_extent,
                                                prior=c.bev_free_space_prior, both_ways=c.bev_free_space_both_ways)
                                 if c.bev_far_judge == "free_space" else None), pick_below=c.bev_pick_below)
             if c.coarse_pose == "bev_search" else None

@@ -71,6 +71,36 @@ def test_batches_masks_and_non_finite_poses():
     assert bool(free[40 + 3, 40]) and float(free.float().mean()) < 0.2
 
 
+def _dead_end(origin_x: float, seed: int) -> torch.Tensor:
+    """A street along x (walls at y = +-6 m from x = -70 to 55 m, its ground) closed by a wall at
+    x = 55 m, seen from (origin_x, 0): points in that sensor's frame."""
+    g = torch.Generator().manual_seed(seed)
+    x, y = torch.arange(-70.0, 55.0, 0.25), torch.arange(-6.0, 6.01, 0.25)
+    parts = []
+    for z in torch.arange(-1.5, 2.0, 0.25):
+        for side in (-6.0, 6.0):
+            parts.append(torch.stack([x, torch.full_like(x, side), torch.full_like(x, float(z))], 1))
+        parts.append(torch.stack([torch.full_like(y, 55.0), y, torch.full_like(y, float(z))], 1))
+    gx, gy = torch.meshgrid(torch.arange(-70.0, 55.0, 0.5), torch.arange(-5.5, 5.6, 0.5), indexing="ij")
+    parts.append(torch.stack([gx.flatten(), gy.flatten(), torch.full((gx.numel(),), -1.7)], 1))
+    pts = torch.cat(parts) - torch.tensor([origin_x, 0.0, 0.0])
+    return pts + 0.01 * torch.randn(pts.shape, generator=g)
+
+
+def test_a_larger_extent_sees_the_structure_of_far_pairs():
+    # scans 30 m apart along a street: the right placement and one 10 m short lay the same walls
+    # within 40 m of the target; only the street's end, 55 m ahead, tells them apart (laid on the
+    # target's end wall, or in the free street before it)
+    src, tgt = _dead_end(30.0, 0)[None], _dead_end(0.0, 1)[None]
+    mask_s, mask_t = torch.ones(src.shape[:2], dtype=torch.bool), torch.ones(tgt.shape[:2], dtype=torch.bool)
+    T = torch.stack([_shift(0.0), _shift(0.0)])
+    T[0, 0, 3], T[1, 0, 3] = 30.0, 20.0
+    near, far = (FreeSpaceCheck(extent=e, prior=10.0, both_ways=False)(src, mask_s, tgt, mask_t, T[None])[0]
+                 for e in (40.0, 60.0))
+    assert abs(float(near[0] - near[1])) < 1e-6  # a tie within 40 m
+    assert float(far[0]) > float(far[1]) + 0.02  # the end wall on the end wall, not in the street
+
+
 def test_bad_input_is_named():
     check = FreeSpaceCheck()
     src, mask = torch.zeros(1, 10, 3), torch.ones(1, 10, dtype=torch.bool)
@@ -97,6 +127,12 @@ def test_the_far_search_picks_with_it_in_the_recipe():
     one_way = recipes.create_model("regformer_pp_kitti_bev", pretrained=False, bev_far_judge="free_space",
                                    bev_free_space_both_ways=False)
     assert not one_way.coarse_search.pick.both_ways
+    assert model.coarse_search.pick.extent == model.config.bev_extent  # by default, the search's maps
+    wide = recipes.create_model("regformer_pp_kitti_bev", pretrained=False, bev_far_judge="free_space",
+                                bev_free_space_extent=60.0)
+    assert wide.coarse_search.pick.extent == 60.0
+    with pytest.raises(ValueError, match="bev_free_space_extent"):
+        RegFormerConfig(bev_free_space_extent=0.0)
     for bad in (dict(bev_pick_below=1.5), dict(bev_free_space_prior=0.0)):
         with pytest.raises(ValueError, match="bev_pick_below"):
             RegFormerConfig(**bad)

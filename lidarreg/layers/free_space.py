@@ -19,7 +19,9 @@ placement for all 179 pairs that have one both ways (one way: 177), where the co
 placement without a rival) alone picks 166 (docs/bev_search.md, "The free-space pick").
 ``BEVPoseSearch(pick=FreeSpaceCheck(), pick_below=...)`` and ``bev_far_judge = "free_space"``
 in the recipes use it; the bundled weights let it choose where the confidence doubts every
-candidate (``bev_pick_below = 0.25``, ``prior = 10``, both ways).
+candidate (``bev_pick_below = 0.25``, ``prior = 10``, both ways), on maps as wide as the far
+search's (``extent = 60``, ``bev_free_space_extent``): the structure that tells the placements
+of scans 20-40 m apart from each other often lies beyond 40 m of the target's sensor.
 """
 
 from __future__ import annotations
