@@ -137,6 +137,11 @@ class RegFormerConfig:
     bev_free_space_both_ways: bool = True
     """The free-space check also moves the target onto the source by the inverse pose
     (``FreeSpaceCheck(both_ways=...)``; False: the moved source against the target's free space)."""
+    bev_free_space_score: str = "ratio"
+    """The free-space check's score: ``ratio`` (overlap over overlap, violations and prior) or
+    ``margin`` (overlap less ``bev_free_space_weight`` times the structure laid in seen free space;
+    ``FreeSpaceCheck(score=..., free_weight=...)``)."""
+    bev_free_space_weight: float = 0.5
     bev_free_space_extent: float | None = None
     """Half side of the free-space check's maps (m; ``FreeSpaceCheck(extent=...)``; None:
     ``bev_extent``). The far search's extent, ``bev_far_extent``, lets it see the structure of
@@ -232,6 +237,9 @@ class RegFormerConfig:
             raise ValueError(f"refine_fallback_margin must be None or in [0, 1], got {self.refine_fallback_margin!r}")
         if self.bev_far_judge not in ("overlap", "confidence", "free_space"):
             raise ValueError(f"bev_far_judge must be 'overlap', 'confidence' or 'free_space', got {self.bev_far_judge!r}")
+        if self.bev_free_space_score not in ("ratio", "margin") or self.bev_free_space_weight < 0:
+            raise ValueError(f"bev_free_space_score must be 'ratio' or 'margin' and bev_free_space_weight >= 0, got "
+                             f"{self.bev_free_space_score!r}, {self.bev_free_space_weight!r}")
         if self.bev_free_space_extent is not None and not self.bev_free_space_extent > 0:
             raise ValueError(f"bev_free_space_extent must be None or positive, got {self.bev_free_space_extent!r}")
         if not 0.0 <= self.bev_pick_below <= 1.0 or not self.bev_free_space_prior > 0:

@@ -81,7 +81,8 @@ class RegFormer(RegistrationModel, nn.Module):
                           pick=(FreeSpaceCheck(cell=c.bev_cell, min_height=c.bev_min_height,
                                                extent=c.bev_extent if c.bev_free_space_extent is None
                                                else c.bev_free_space_extent,
-                                               prior=c.bev_free_space_prior, both_ways=c.bev_free_space_both_ways)
+                                               prior=c.bev_free_space_prior, both_ways=c.bev_free_space_both_ways,
+                                               score=c.bev_free_space_score, free_weight=c.bev_free_space_weight)
                                 if c.bev_far_judge == "free_space" else None), pick_below=c.bev_pick_below)
             if c.coarse_pose == "bev_search" else None
         )

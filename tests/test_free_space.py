@@ -101,6 +101,30 @@ def test_a_larger_extent_sees_the_structure_of_far_pairs():
     assert float(far[0]) > float(far[1]) + 0.02  # the end wall on the end wall, not in the street
 
 
+def test_the_margin_score_counts_overlap_less_the_structure_laid_in_seen_free_space():
+    src, tgt = _street(0)[None], _street(1)[None]
+    mask_s, mask_t = torch.ones(src.shape[:2], dtype=torch.bool), torch.ones(tgt.shape[:2], dtype=torch.bool)
+    T = torch.stack([_shift(0.0), _shift(8.0)])[None]
+    T_bad = T.clone()
+    T_bad[0, 1, 0, 0] = math.nan
+    for both in (False, True):
+        margin = FreeSpaceCheck(score="margin", free_weight=0.5, both_ways=both)
+        got = margin(src, mask_s, tgt, mask_t, T)[0]
+        overlap, _, free, _ = margin._counts(src, mask_s, tgt, mask_t, T)
+        if both:
+            back = margin._counts(tgt, mask_t, src, mask_s, torch.linalg.inv(T))
+            overlap, free = overlap + back[0], free + back[2]
+        assert torch.allclose(got, (overlap - 0.5 * free)[0])
+        assert float(free[0, 0]) == 0.0 and float(free[0, 1]) > 20  # a wall in the street the target saw down
+        assert float(got[0]) > float(got[1])
+        assert float(margin(src, mask_s, tgt, mask_t, T_bad)[0, 1]) == float("-inf")  # never picked
+    # the violations of the ratio also count the target's own structure seen past; "free" does not
+    _, violations, free, _ = FreeSpaceCheck()._counts(src, mask_s, tgt, mask_t, T)
+    assert bool((free <= violations).all())
+    with pytest.raises(ValueError, match="score"):
+        FreeSpaceCheck(score="difference")
+
+
 def test_bad_input_is_named():
     check = FreeSpaceCheck()
     src, mask = torch.zeros(1, 10, 3), torch.ones(1, 10, dtype=torch.bool)
@@ -133,6 +157,12 @@ def test_the_far_search_picks_with_it_in_the_recipe():
     assert wide.coarse_search.pick.extent == 60.0
     with pytest.raises(ValueError, match="bev_free_space_extent"):
         RegFormerConfig(bev_free_space_extent=0.0)
+    margin = recipes.create_model("regformer_pp_kitti_bev", pretrained=False, bev_far_judge="free_space",
+                                  bev_free_space_score="margin", bev_free_space_weight=0.25)
+    assert margin.coarse_search.pick.score == "margin" and margin.coarse_search.pick.free_weight == 0.25
+    assert model.coarse_search.pick.score == "ratio"  # the default
+    with pytest.raises(ValueError, match="bev_free_space_score"):
+        RegFormerConfig(bev_free_space_score="difference")
     for bad in (dict(bev_pick_below=1.5), dict(bev_free_space_prior=0.0)):
         with pytest.raises(ValueError, match="bev_pick_below"):
             RegFormerConfig(**bad)

@@ -8,8 +8,10 @@ for each candidate source -> target pose, the structure cells of the moved sourc
 the target's (``overlap``) and those that lie nearer the target's sensor than its farthest
 return in their direction, less a margin (``violations``: a cell on the target's own structure
 counts too where the target saw farther beside it), and scores
-``overlap / (overlap + violations + prior)``. Both ways (the default): the same counts of the
-target moved onto the source by the inverse pose are added to both, so that a placement that
+``overlap / (overlap + violations + prior)`` (``score="margin"``: ``overlap - free_weight *
+free``, ``free`` the violations off the target's own structure, in cells). Both ways (the
+default): the same counts of the target moved onto the source by the inverse pose are added
+to both, so that a placement that
 lays the source where the target saw through, or the target where the source saw through,
 scores low, and the score of a pose is that of its inverse with the scans swapped.
 
@@ -49,15 +51,26 @@ class FreeSpaceCheck(nn.Module):
             low whatever their share (1: the bare ratio).
         both_ways: also count the target moved onto the source by the inverse pose (False: the
             moved source against the target's free space only).
+        score: ``"ratio"``, ``overlap / (overlap + violations + prior)`` in [0, 1); or
+            ``"margin"``, ``overlap - free_weight * free`` in cells, ``free`` the moved source's
+            structure cells in the target's seen free space off the target's own structure
+            (the correlation of ``BEVPoseSearch(far_free_candidates=...)``, for a pose).
+        free_weight: the weight of those cells in the ``"margin"`` score.
 
     ``forward(src_xyz (B, N, 3), src_mask (B, N), tgt_xyz (B, M, 3), tgt_mask (B, M),
-    transforms (B, K, 4, 4))`` -> (B, K) scores in [0, 1); no gradient. The points are in
-    their sensors' frames (the target's sensor at its origin).
+    transforms (B, K, 4, 4))`` -> (B, K) scores (a non-finite pose scores 0, or -inf by the
+    margin); no gradient. The points are in their sensors' frames (the target's sensor at its
+    origin).
     """
 
     def __init__(self, cell: float = 1.0, extent: float = 40.0, min_height: float = 0.3, *, bins: int = 720,
-                 margin: float = 2.0, prior: float = 1.0, both_ways: bool = True) -> None:
+                 margin: float = 2.0, prior: float = 1.0, both_ways: bool = True, score: str = "ratio",
+                 free_weight: float = 0.5) -> None:
         super().__init__()
+        if score not in ("ratio", "margin") or free_weight < 0:
+            raise ValueError(f"FreeSpaceCheck: score must be 'ratio' or 'margin' and free_weight >= 0, got "
+                             f"score={score!r}, free_weight={free_weight}")
+        self.score, self.free_weight = score, float(free_weight)
         if cell <= 0 or extent <= 0 or bins < 1 or margin < 0 or prior <= 0:
             raise ValueError(f"FreeSpaceCheck: cell, extent, bins and prior must be positive and margin >= 0, got "
                              f"cell={cell}, extent={extent}, bins={bins}, margin={margin}, prior={prior}")
@@ -67,11 +80,13 @@ class FreeSpaceCheck(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"cell={self.cell}, extent={self.extent}, min_height={self.min_height}, bins={self.bins}, "
-                f"margin={self.margin}, prior={self.prior}, both_ways={self.both_ways}")
+                f"margin={self.margin}, prior={self.prior}, both_ways={self.both_ways}"
+                + (f", score={self.score!r}, free_weight={self.free_weight}" if self.score != "ratio" else ""))
 
     def _counts(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
-                transforms: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """(overlap (B, K), violations (B, K), finite (B, K)) of the sources moved onto the targets."""
+                transforms: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(overlap (B, K), violations (B, K), free (B, K), finite (B, K)) of the sources moved onto
+        the targets (``free``: the violations off the target's structure)."""
         B, K = transforms.shape[:2]
         kw = dict(cell=self.cell, extent=self.extent, min_height=self.min_height)
         smap, finite = moved_structure_maps(src_xyz, src_mask, transforms, **kw)
@@ -81,7 +96,8 @@ class FreeSpaceCheck(nn.Module):
                                   margin=self.margin)
         overlap = (smap & tmap[:, None]).flatten(2).sum(2).float()
         violations = (smap & seen_free[:, None]).flatten(2).sum(2).float()
-        return overlap, violations, finite.view(B, K)
+        free = (smap & (seen_free & ~tmap)[:, None]).flatten(2).sum(2).float()
+        return overlap, violations, free, finite.view(B, K)
 
     @torch.no_grad()
     def forward(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
@@ -90,10 +106,12 @@ class FreeSpaceCheck(nn.Module):
         B = src_xyz.shape[0]
         if transforms.ndim != 4 or transforms.shape[0] != B or transforms.shape[-2:] != (4, 4):
             raise ValueError(f"transforms must be (B, K, 4, 4) with B = {B}, got {tuple(transforms.shape)}")
-        overlap, violations, finite = self._counts(src_xyz, src_mask, tgt_xyz, tgt_mask, transforms)
+        overlap, violations, free, finite = self._counts(src_xyz, src_mask, tgt_xyz, tgt_mask, transforms)
         if self.both_ways:
             inverse = se3_inverse(transforms.detach().float())  # target -> source (a non-finite pose stays so)
-            back_overlap, back_violations, _ = self._counts(tgt_xyz, tgt_mask, src_xyz, src_mask, inverse)
-            overlap, violations = overlap + back_overlap, violations + back_violations
+            back = self._counts(tgt_xyz, tgt_mask, src_xyz, src_mask, inverse)
+            overlap, violations, free = overlap + back[0], violations + back[1], free + back[2]
+        if self.score == "margin":
+            return torch.where(finite, overlap - self.free_weight * free, float("-inf"))
         score = overlap / (overlap + violations + self.prior)
         return torch.where(finite, score, 0.0)
