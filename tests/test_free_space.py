@@ -110,16 +110,17 @@ def test_the_margin_score_counts_overlap_less_the_structure_laid_in_seen_free_sp
     for both in (False, True):
         margin = FreeSpaceCheck(score="margin", free_weight=0.5, both_ways=both)
         got = margin(src, mask_s, tgt, mask_t, T)[0]
-        overlap, _, free, _ = margin._counts(src, mask_s, tgt, mask_t, T)
+        overlap, free, _ = margin._counts(src, mask_s, tgt, mask_t, T)  # free: the margin's violations
         if both:
             back = margin._counts(tgt, mask_t, src, mask_s, torch.linalg.inv(T))
-            overlap, free = overlap + back[0], free + back[2]
+            overlap, free = overlap + back[0], free + back[1]
         assert torch.allclose(got, (overlap - 0.5 * free)[0])
         assert float(free[0, 0]) == 0.0 and float(free[0, 1]) > 20  # a wall in the street the target saw down
         assert float(got[0]) > float(got[1])
         assert float(margin(src, mask_s, tgt, mask_t, T_bad)[0, 1]) == float("-inf")  # never picked
     # the violations of the ratio also count the target's own structure seen past; "free" does not
-    _, violations, free, _ = FreeSpaceCheck()._counts(src, mask_s, tgt, mask_t, T)
+    _, violations, _ = FreeSpaceCheck()._counts(src, mask_s, tgt, mask_t, T)
+    _, free, _ = FreeSpaceCheck(score="margin")._counts(src, mask_s, tgt, mask_t, T)
     assert bool((free <= violations).all())
     with pytest.raises(ValueError, match="score"):
         FreeSpaceCheck(score="difference")

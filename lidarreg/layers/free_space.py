@@ -84,9 +84,9 @@ class FreeSpaceCheck(nn.Module):
                 + (f", score={self.score!r}, free_weight={self.free_weight}" if self.score != "ratio" else ""))
 
     def _counts(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
-                transforms: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """(overlap (B, K), violations (B, K), free (B, K), finite (B, K)) of the sources moved onto
-        the targets (``free``: the violations off the target's structure)."""
+                transforms: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(overlap (B, K), violations (B, K), finite (B, K)) of the sources moved onto the targets;
+        with ``score="margin"`` the violations off the target's own structure (``free``)."""
         B, K = transforms.shape[:2]
         kw = dict(cell=self.cell, extent=self.extent, min_height=self.min_height)
         smap, finite = moved_structure_maps(src_xyz, src_mask, transforms, **kw)
@@ -95,9 +95,10 @@ class FreeSpaceCheck(nn.Module):
         seen_free = seen_free_map(tgt_xyz, tgt_mask, cell=self.cell, extent=self.extent, bins=self.bins,
                                   margin=self.margin)
         overlap = (smap & tmap[:, None]).flatten(2).sum(2).float()
+        if self.score == "margin":
+            seen_free = seen_free & ~tmap
         violations = (smap & seen_free[:, None]).flatten(2).sum(2).float()
-        free = (smap & (seen_free & ~tmap)[:, None]).flatten(2).sum(2).float()
-        return overlap, violations, free, finite.view(B, K)
+        return overlap, violations, finite.view(B, K)
 
     @torch.no_grad()
     def forward(self, src_xyz: Tensor, src_mask: Tensor, tgt_xyz: Tensor, tgt_mask: Tensor,
@@ -106,12 +107,12 @@ class FreeSpaceCheck(nn.Module):
         B = src_xyz.shape[0]
         if transforms.ndim != 4 or transforms.shape[0] != B or transforms.shape[-2:] != (4, 4):
             raise ValueError(f"transforms must be (B, K, 4, 4) with B = {B}, got {tuple(transforms.shape)}")
-        overlap, violations, free, finite = self._counts(src_xyz, src_mask, tgt_xyz, tgt_mask, transforms)
+        overlap, violations, finite = self._counts(src_xyz, src_mask, tgt_xyz, tgt_mask, transforms)
         if self.both_ways:
             inverse = se3_inverse(transforms.detach().float())  # target -> source (a non-finite pose stays so)
-            back = self._counts(tgt_xyz, tgt_mask, src_xyz, src_mask, inverse)
-            overlap, violations, free = overlap + back[0], violations + back[1], free + back[2]
-        if self.score == "margin":
-            return torch.where(finite, overlap - self.free_weight * free, float("-inf"))
+            back_overlap, back_violations, _ = self._counts(tgt_xyz, tgt_mask, src_xyz, src_mask, inverse)
+            overlap, violations = overlap + back_overlap, violations + back_violations
+        if self.score == "margin":  # the violations off the target's structure, weighted
+            return torch.where(finite, overlap - self.free_weight * violations, float("-inf"))
         score = overlap / (overlap + violations + self.prior)
         return torch.where(finite, score, 0.0)
