@@ -17,14 +17,16 @@ On a GPU (``--device cuda``): CUDA-synchronised timing after warm-up, fp32 and b
 
 The process first lets malloc keep freed memory (:func:`lidarreg.runtime.keep_freed_memory`)
 and, before torch loads, sets how idle OpenMP threads wait (:func:`lidarreg.runtime.openmp_wait`,
-``--wait``, default ``brief``), as the ``lidarreg`` commands other than ``train`` do (unless the
-environment sets it); GICP runs in the same process, so both sides have them. ``--plain``
+``--wait``, default ``auto``: spin where the CPUs are idle, wait passively where another
+process keeps them busy), as the ``lidarreg`` commands other than ``train`` do (unless the
+environment sets it); GICP runs in the same process, so both sides have them. The first line
+printed gives the setting taken. ``--plain``
 leaves malloc as it is; ``--wait default`` leaves OpenMP to its defaults.
 
 Usage::
 
     python benchmarks/bench_model.py [--repeat 7] [--threads 2] [--device cpu|cuda] [--plain]
-        [--wait brief|passive|default] [--json]
+        [--wait auto|spin|brief|passive|default] [--json]
 """
 
 from __future__ import annotations
@@ -42,13 +44,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from lidarreg.runtime import OPENMP_WAITS, openmp_wait  # noqa: E402  (does not load torch)
 
-WAITS = (*OPENMP_WAITS, "default")
+WAITS = (*OPENMP_WAITS, "auto", "default")
 
 
 def _early_wait() -> str:
     """``--wait``, set before torch loads (the OpenMP runtime reads it once, when it loads)."""
     ap = argparse.ArgumentParser(add_help=False)
-    ap.add_argument("--wait", default="brief", choices=WAITS)
+    ap.add_argument("--wait", default="auto", choices=WAITS)
     wait = ap.parse_known_args()[0].wait
     if wait != "default":
         openmp_wait(wait)
@@ -89,7 +91,7 @@ def main() -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--plain", action="store_true",
                     help="leave malloc as it is (the lidarreg commands keep freed memory, lidarreg.runtime)")
-    ap.add_argument("--wait", default="brief", choices=WAITS,
+    ap.add_argument("--wait", default="auto", choices=WAITS,
                     help="how idle OpenMP threads wait (lidarreg.runtime.openmp_wait; default: as the commands)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

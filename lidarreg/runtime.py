@@ -27,17 +27,21 @@ Windows) have no such switch; there it returns False and changes nothing.
 :func:`openmp_wait` sets how torch's OpenMP threads wait between parallel regions, for a
 process that has not loaded torch yet (the runtime reads it once, when it loads). A
 registration runs some 1,600 short parallel regions (element-wise operations on images and
-clouds, small matrix products); threads that sleep at once after each (``"passive"``,
+clouds, small matrix products). Threads that sleep at once after each (``"passive"``,
 ``OMP_WAIT_POLICY=PASSIVE``) must be woken for the next, tens of microseconds each on a
-virtual machine, and threads that spin long (OpenMP's default) take a core from whatever else
-runs. ``"brief"`` keeps passive waiting but spins ``GOMP_SPINCOUNT`` = 1000 times first (tens
-of microseconds): on an idle machine a registration then runs about a third faster than with
-passive waiting, and on a busy one it loses less than OpenMP's default spinning does
-(measured in docs/recipes.md, Speed on the CPU). The ``lidarreg`` commands use ``"brief"``, and
-``"passive"`` for training (long steps of large operations, on shared cores), unless the
-environment sets either variable. ``GOMP_SPINCOUNT``
-is GNU OpenMP's (the runtime of the PyPI torch for Linux); other runtimes read the policy only.
-It changes no result.
+virtual machine; threads that spin a while first (``"spin"``: ``GOMP_SPINCOUNT`` = 10000, about
+a hundred microseconds, then sleep) are awake for the next region, and on idle cores a
+registration then runs about a third faster than spinning only briefly (``"brief"``, 1000). But
+a thread that spins where another process needs the core takes the core from it: with one of
+two cores busy, a registration took about four times as long spinning (10000) as waiting
+passively. ``"auto"`` chooses between the two when it is called: ``"spin"`` where the CPUs this
+process may run on are idle (:func:`cpus_busy` below half a CPU), ``"passive"`` where other
+processes keep them busy (and ``"brief"`` where it cannot tell: not Linux). It looks once, at
+the start; a process that runs for long on a machine whose load changes should choose itself.
+The ``lidarreg`` commands use ``"auto"``, and ``"passive"`` for training (long steps of large
+operations, on shared cores), unless the environment sets either variable (measured in
+docs/recipes.md, Speed on the CPU). ``GOMP_SPINCOUNT`` is GNU OpenMP's (the runtime of the PyPI
+torch for Linux); other runtimes read the policy only. It changes no result.
 """
 
 from __future__ import annotations
@@ -46,14 +50,19 @@ import ctypes
 import ctypes.util
 import os
 import sys
+import time
 
-__all__ = ["OPENMP_WAITS", "keep_freed_memory", "keeps_freed_memory", "openmp_wait", "release_freed_memory"]
+__all__ = ["OPENMP_WAITS", "auto_wait", "cpus_busy", "keep_freed_memory", "keeps_freed_memory", "openmp_wait",
+           "release_freed_memory"]
 
 #: the environment of each :func:`openmp_wait` policy
 OPENMP_WAITS: dict[str, dict[str, str]] = {
     "passive": {"OMP_WAIT_POLICY": "PASSIVE"},
     "brief": {"OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": "1000"},
+    "spin": {"OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": "10000"},
 }
+#: other processes' load (CPUs) from which ``"auto"`` waits passively instead of spinning
+BUSY_CPUS = 0.5
 
 # glibc <malloc.h>
 _M_TRIM_THRESHOLD = -1
@@ -122,8 +131,59 @@ def release_freed_memory() -> bool:
     return True
 
 
+def cpus_busy(interval: float = 0.1) -> float | None:
+    """How many of the CPUs this process may run on other processes keep busy now.
+
+    Reads the CPUs' time counters (``/proc/stat``) twice, ``interval`` seconds apart (this
+    process sleeps meanwhile), and sums the busy share of each CPU of the process's affinity
+    set: 0.0 on idle CPUs, 1.0 where one CPU was busy all the time. None where there is no
+    ``/proc/stat`` (not Linux) or it cannot be read.
+    """
+    if interval <= 0:
+        raise ValueError(f"interval must be positive, got {interval!r}")
+    try:
+        cpus = os.sched_getaffinity(0)
+        before = _cpu_times(cpus)
+        time.sleep(interval)
+        after = _cpu_times(cpus)
+    except (OSError, AttributeError, ValueError):
+        return None
+    busy = 0.0
+    for cpu, (idle0, total0) in before.items():
+        idle1, total1 = after.get(cpu, (idle0, total0))
+        if total1 > total0:
+            busy += 1.0 - (idle1 - idle0) / (total1 - total0)
+    return busy
+
+
+def _cpu_times(cpus: set[int]) -> dict[int, tuple[int, int]]:
+    """``{cpu: (idle + iowait ticks, all ticks)}`` of the CPUs ``cpus`` from ``/proc/stat``."""
+    times = {}
+    with open("/proc/stat") as f:
+        for line in f:
+            name, *fields = line.split()
+            if not name.startswith("cpu") or name == "cpu":
+                continue
+            cpu = int(name[3:])
+            if cpu in cpus:
+                ticks = [int(x) for x in fields[:8]]  # user nice system idle iowait irq softirq steal
+                times[cpu] = (ticks[3] + ticks[4], sum(ticks))
+    if not times:
+        raise ValueError("no CPU of the affinity set in /proc/stat")
+    return times
+
+
+def auto_wait(busy: float | None) -> str:
+    """The policy ``"auto"`` takes for ``busy`` CPUs used by other processes (:func:`cpus_busy`):
+    ``"spin"`` below :data:`BUSY_CPUS`, ``"passive"`` from it, ``"brief"`` where unknown (None)."""
+    if busy is None:
+        return "brief"
+    return "spin" if busy < BUSY_CPUS else "passive"
+
+
 def openmp_wait(policy: str) -> bool:
-    """Set how torch's idle OpenMP threads wait: ``"passive"`` or ``"brief"`` (module docstring).
+    """Set how torch's idle OpenMP threads wait: ``"passive"``, ``"brief"``, ``"spin"``, or
+    ``"auto"`` (one of those by the load of the CPUs now, :func:`auto_wait`; module docstring).
 
     Call it before torch is imported: the OpenMP runtime reads its environment once, when it
     loads. A setting of the environment (``OMP_WAIT_POLICY`` or ``GOMP_SPINCOUNT``) wins.
@@ -135,9 +195,11 @@ def openmp_wait(policy: str) -> bool:
     Raises:
         ValueError: an unknown policy.
     """
-    if policy not in OPENMP_WAITS:
-        raise ValueError(f"policy must be one of {sorted(OPENMP_WAITS)}, got {policy!r}")
+    if policy not in OPENMP_WAITS and policy != "auto":
+        raise ValueError(f"policy must be one of {sorted([*OPENMP_WAITS, 'auto'])}, got {policy!r}")
     if "torch" in sys.modules or any(k in os.environ for k in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")):
         return False
+    if policy == "auto":
+        policy = auto_wait(cpus_busy())
     os.environ.update(OPENMP_WAITS[policy])
     return True

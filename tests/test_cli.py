@@ -420,8 +420,8 @@ def test_bench_times_a_method_against_gicp():
 
 def test_cli_threads_wait_as_the_command_needs_unless_told_otherwise():
     """Before torch loads, the CLI makes training wait passively (threads that spin collapse on
-    a shared machine) and the other commands spin briefly first (registration's many short
-    parallel regions), and leaves a setting of the user's alone."""
+    a shared machine) and the other commands spin first where the CPUs are idle (registration's
+    many short parallel regions), and leaves a setting of the user's alone."""
     import os
     import subprocess
     import sys
@@ -437,8 +437,9 @@ def test_cli_threads_wait_as_the_command_needs_unless_told_otherwise():
         return out.stdout.split()
 
     assert policy("train") == ["PASSIVE", "None", "False"]
-    assert policy("register") == ["PASSIVE", "1000", "False"]
-    assert policy("odometry") == ["PASSIVE", "1000", "False"]
+    # the others by the CPUs' load when they start: spin on idle CPUs, passive on busy ones
+    assert policy("register") in (["PASSIVE", "10000", "False"], ["PASSIVE", "None", "False"])
+    assert policy("odometry") in (["PASSIVE", "10000", "False"], ["PASSIVE", "None", "False"])
     assert policy("register", OMP_WAIT_POLICY="ACTIVE") == ["ACTIVE", "None", "False"]
     assert policy("train", GOMP_SPINCOUNT="10") == ["None", "10", "False"]
 
@@ -448,6 +449,37 @@ def test_openmp_wait_leaves_a_loaded_runtime_and_rejects_unknown_policies():
 
     from lidarreg.runtime import openmp_wait
 
-    assert openmp_wait("brief") is False
+    assert openmp_wait("brief") is False and openmp_wait("auto") is False
     with pytest.raises(ValueError, match="policy must be one of"):
-        openmp_wait("spin")
+        openmp_wait("spinning")
+
+
+def test_auto_wait_spins_on_idle_cpus_and_waits_passively_on_busy_ones(monkeypatch):
+    import os
+
+    import lidarreg.runtime as rt
+
+    assert rt.auto_wait(0.0) == "spin" and rt.auto_wait(0.3) == "spin"
+    assert rt.auto_wait(0.5) == "passive" and rt.auto_wait(1.0) == "passive"
+    assert rt.auto_wait(None) == "brief"  # no /proc/stat: the short spin
+    assert rt.OPENMP_WAITS["spin"]["GOMP_SPINCOUNT"] == "10000"
+    with pytest.raises(ValueError, match="interval"):
+        rt.cpus_busy(0.0)
+    busy = rt.cpus_busy(0.05)
+    if busy is not None:  # Linux: a share of the process's CPUs
+        assert 0.0 <= busy <= len(os.sched_getaffinity(0)) + 1e-6
+
+    # the counters of one busy and one idle CPU: one CPU busy
+    ticks = iter([{0: (100, 1000), 1: (100, 1000)}, {0: (100, 1100), 1: (200, 1100)}])
+    monkeypatch.setattr(rt, "_cpu_times", lambda cpus: next(ticks))
+    monkeypatch.setattr(rt.time, "sleep", lambda s: None)
+    assert rt.cpus_busy() == pytest.approx(1.0)
+    # "auto" sets what it chose (torch must not be loaded: in a fresh process)
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    code = ("import os, lidarreg.runtime as r\n"
+            "r.cpus_busy = lambda interval=0.1: float(os.environ['BUSY'])\n"
+            "print(r.openmp_wait('auto'), os.environ.get('GOMP_SPINCOUNT'))")
+    for busy, want in (("0.0", "True 10000"), ("1.5", "True None")):
+        out = subprocess.run([sys.executable, "-c", code], env={**env, "BUSY": busy}, capture_output=True,
+                             text=True, check=True)
+        assert out.stdout.strip() == want

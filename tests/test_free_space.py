@@ -162,6 +162,9 @@ def test_the_far_search_picks_with_it_in_the_recipe():
                                   bev_free_space_score="margin", bev_free_space_weight=0.25)
     assert margin.coarse_search.pick.score == "margin" and margin.coarse_search.pick.free_weight == 0.25
     assert model.coarse_search.pick.score == "ratio"  # the default
+    # the bundled recipe picks by the margin, on the far search's maps
+    planes = recipes.create_model("regformer_pp_kitti_bev_planes", pretrained=False).coarse_search.pick
+    assert (planes.score, planes.free_weight, planes.extent) == ("margin", 0.5, 60.0)
     with pytest.raises(ValueError, match="bev_free_space_score"):
         RegFormerConfig(bev_free_space_score="difference")
     for bad in (dict(bev_pick_below=1.5), dict(bev_free_space_prior=0.0)):

@@ -9,9 +9,11 @@ Before torch loads, the commands set how its idle OpenMP threads wait
 waits passively (``OMP_WAIT_POLICY=PASSIVE``: idle threads sleep, so training does not collapse
 when another process holds a core; on two CPU cores a training step of ``regformer_pp_kitti``,
 64 x 1792, batch 1, 2 threads, took 0.89 s idle and 2.95 s with one core busy by default,
-against 0.92 s and 1.46 s passive), the other commands spin briefly first (``"brief"``:
-registration runs many short parallel regions, and waking sleeping threads for each costs
-about a third of its time on an idle machine).
+against 0.92 s and 1.46 s passive), the other commands choose by the load of the CPUs when
+they start (``"auto"``): where they are idle, the threads spin about a hundred microseconds
+before they sleep (registration runs many short parallel regions, and waking sleeping threads
+for each costs about a third of its time on an idle machine); where another process keeps them
+busy, the threads wait passively (a spinning thread would take the core that process needs).
 
 Every command also lets ``malloc`` keep freed memory for reuse
 (:func:`lidarreg.runtime.keep_freed_memory`): large tensors then no longer come as fresh,
@@ -35,7 +37,7 @@ __all__ = ["UserError", "app", "main", "user_errors"]
 @app.callback()
 def _root(ctx: typer.Context) -> None:
     """LiDAR point-cloud registration with RegFormer / RegFormer++ layers."""
-    openmp_wait("passive" if ctx.invoked_subcommand == "train" else "brief")  # before torch loads
+    openmp_wait("passive" if ctx.invoked_subcommand == "train" else "auto")  # before torch loads
     keep_freed_memory()
 
 
