@@ -31,7 +31,7 @@ clouds, small matrix products). Threads that sleep at once after each (``"passiv
 ``OMP_WAIT_POLICY=PASSIVE``) must be woken for the next, tens of microseconds each on a
 virtual machine; threads that spin a while first (``"spin"``: ``GOMP_SPINCOUNT`` = 10000, about
 a hundred microseconds, then sleep) are awake for the next region, and on idle cores a
-registration then runs about a third faster than spinning only briefly (``"brief"``, 1000). But
+registration then takes about a sixth less time than spinning only briefly (``"brief"``, 1000). But
 a thread that spins where another process needs the core takes the core from it: with one of
 two cores busy, a registration took about four times as long spinning (10000) as waiting
 passively. ``"auto"`` chooses between the two when it is called: ``"spin"`` where the CPUs this
