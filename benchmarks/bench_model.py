@@ -42,15 +42,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from lidarreg.runtime import OPENMP_WAITS, openmp_wait  # noqa: E402  (does not load torch)
+from lidarreg.runtime import OPENMP_POLICIES, openmp_wait  # noqa: E402  (does not load torch)
 
-WAITS = (*OPENMP_WAITS, "auto", "default")
+WAITS = (*OPENMP_POLICIES, "default")
+WAIT = "auto"  # as the lidarreg commands other than train
 
 
 def _early_wait() -> str:
     """``--wait``, set before torch loads (the OpenMP runtime reads it once, when it loads)."""
     ap = argparse.ArgumentParser(add_help=False)
-    ap.add_argument("--wait", default="auto", choices=WAITS)
+    ap.add_argument("--wait", default=WAIT, choices=WAITS)
     wait = ap.parse_known_args()[0].wait
     if wait != "default":
         openmp_wait(wait)
@@ -91,7 +92,7 @@ def main() -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--plain", action="store_true",
                     help="leave malloc as it is (the lidarreg commands keep freed memory, lidarreg.runtime)")
-    ap.add_argument("--wait", default="auto", choices=WAITS,
+    ap.add_argument("--wait", default=WAIT, choices=WAITS,
                     help="how idle OpenMP threads wait (lidarreg.runtime.openmp_wait; default: as the commands)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

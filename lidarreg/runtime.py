@@ -52,7 +52,7 @@ import os
 import sys
 import time
 
-__all__ = ["OPENMP_WAITS", "auto_wait", "cpus_busy", "keep_freed_memory", "keeps_freed_memory", "openmp_wait",
+__all__ = ["OPENMP_POLICIES", "OPENMP_WAITS", "auto_wait", "cpus_busy", "keep_freed_memory", "keeps_freed_memory", "openmp_wait",
            "release_freed_memory"]
 
 #: the environment of each :func:`openmp_wait` policy
@@ -61,6 +61,8 @@ OPENMP_WAITS: dict[str, dict[str, str]] = {
     "brief": {"OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": "1000"},
     "spin": {"OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": "10000"},
 }
+#: every policy :func:`openmp_wait` takes: those of :data:`OPENMP_WAITS`, and ``"auto"`` (one of them by the load)
+OPENMP_POLICIES: tuple[str, ...] = (*OPENMP_WAITS, "auto")
 #: other processes' load (CPUs) from which ``"auto"`` waits passively instead of spinning
 BUSY_CPUS = 0.5
 
@@ -195,8 +197,8 @@ def openmp_wait(policy: str) -> bool:
     Raises:
         ValueError: an unknown policy.
     """
-    if policy not in OPENMP_WAITS and policy != "auto":
-        raise ValueError(f"policy must be one of {sorted([*OPENMP_WAITS, 'auto'])}, got {policy!r}")
+    if policy not in OPENMP_POLICIES:
+        raise ValueError(f"policy must be one of {sorted(OPENMP_POLICIES)}, got {policy!r}")
     if "torch" in sys.modules or any(k in os.environ for k in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")):
         return False
     if policy == "auto":

@@ -142,6 +142,7 @@ class RegFormerConfig:
     ``margin`` (overlap less ``bev_free_space_weight`` times the structure laid in seen free space;
     ``FreeSpaceCheck(score=..., free_weight=...)``)."""
     bev_free_space_weight: float = 0.5
+    """The weight of the structure laid in seen free space in the ``margin`` score."""
     bev_free_space_extent: float | None = None
     """Half side of the free-space check's maps (m; ``FreeSpaceCheck(extent=...)``; None:
     ``bev_extent``). The far search's extent, ``bev_far_extent``, lets it see the structure of
