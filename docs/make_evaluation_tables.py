@@ -8,7 +8,7 @@ learned weight) on the same pairs:
   :mod:`lidarreg.evaluation.hard_set` (seeds 6000-6003, 6100-6103, 6300-6303, 6400-6403): RR,
   the AUROC of the confidence against success, and the shares of successes and failures
   accepted at the default threshold, per set, and per kind on the first held-out set;
-* ``far``: three held-out drives (seeds 6200, 6500 and 6600, 200 frames each), pairs 20-40 m apart in
+* ``far``: five held-out drives (seeds 6200, 6500, 6600, 6700 and 6800, 200 frames each), pairs 20-40 m apart in
   both orders (every 7th frame with the frames 20-40 m from it, 15 of them spread over the
   distances), and ``lidarreg eval --protocol min-distance:10`` / ``min-distance:20`` on the same
   drives;
@@ -46,8 +46,9 @@ from lidarreg.evaluation.metrics import registration_errors, summarize_confidenc
 
 METHODS = (("bundled network", "pretrained"), ("BEV search alone", "bev-search"))
 #: the far drives: 6200 (its far pairs prompted the far search's judge), 6500 (drawn after every choice
-#: but the far search's 1 m maps), 6600 (drawn after every choice)
-FAR_SEEDS = (6200, 6500, 6600)
+#: but the far search's 1 m maps), 6600 (drawn after every choice but the pick's), 6700 and 6800 (drawn
+#: after every choice)
+FAR_SEEDS = (6200, 6500, 6600, 6700, 6800)
 
 
 def _pct(x: float) -> str:
