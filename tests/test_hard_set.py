@@ -18,7 +18,8 @@ def test_the_sets_share_no_seed_with_each_other_or_with_the_other_drives():
             for normal, sparse in (CALIBRATION_SEEDS, TEST_SEEDS, SECOND_TEST_SEEDS, THIRD_TEST_SEEDS,
                                    FOURTH_TEST_SEEDS)]
     assert all(a.isdisjoint(b) for i, a in enumerate(sets) for b in sets[i + 1:])
-    others = (set(range(2000, 2010)) | set(range(1000, 1005)) | {4242, 6200, 6500, 6600, 6700, 6800}  # validation, card and demo, docs' drives
+    others = (set(range(2000, 2010)) | set(range(1000, 1005))  # validation, card and demo
+              | {4242, 6200, 6500, 6600, 6700, 6800}  # the docs' drives
               | set(range(6010, 6018)) | set(range(7400, 7410)))  # the far search's later and development drives
     assert all(s.isdisjoint(others) for s in sets)
 
