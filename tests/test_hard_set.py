@@ -20,7 +20,8 @@ def test_the_sets_share_no_seed_with_each_other_or_with_the_other_drives():
     assert all(a.isdisjoint(b) for i, a in enumerate(sets) for b in sets[i + 1:])
     others = (set(range(2000, 2010)) | set(range(1000, 1005))  # validation, card and demo
               | {4242, 6200, 6500, 6600, 6700, 6800}  # the docs' drives
-              | set(range(6010, 6018)) | set(range(7400, 7410)))  # the far search's later and development drives
+              | set(range(6010, 6018)) | set(range(7400, 7420))  # the far search's later and development drives
+              | {a + k for a in (8100, 8200, 8300) for k in range(11)})  # the confidence's development sets
     assert all(s.isdisjoint(others) for s in sets)
 
 
