@@ -4,8 +4,9 @@ validation set, far pairs, and the example table of ``lidarreg eval``.
 Every row is given for the bundled network and for its BEV search alone (``bev-search``, no
 learned weight) on the same pairs:
 
-* ``hard``: the calibration and the three held-out sets of drives of
-  :mod:`lidarreg.evaluation.hard_set` (seeds 6000-6003, 6100-6103, 6300-6303, 6400-6403): RR,
+* ``hard``: the calibration and the four held-out sets of drives of
+  :mod:`lidarreg.evaluation.hard_set` (seeds 6000-6003, 6100-6103, 6300-6303, 6400-6403,
+  7000-7010): RR,
   the AUROC of the confidence against success, and the shares of successes and failures
   accepted at the default threshold, per set, and per kind on the first held-out set;
 * ``far``: five held-out drives (seeds 6200, 6500, 6600, 6700 and 6800, 200 frames each), pairs 20-40 m apart in
